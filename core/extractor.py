@@ -1,0 +1,534 @@
+"""Clinical joint angles from per-segment world rotations (paper section 2.2), frame by frame.
+
+Use: build one ``AngleExtractor(table, segments=...)`` per stream, then call ``update(R, t,
+root)`` once per captured frame in capture order. ``extract_batch`` does the same over a whole
+recording and gives the same numbers. Per frame and joint (parent P, child C, sides r/l):
+
+1. ``R_local = R_P^T R_C``, ``R_motion = R_local R_rest_local^T`` (parent-frame coordinates);
+   the pelvis (root) uses its world rotation with the heading removed (``core.pelvis``);
+2. swing-twist of ``R_motion`` about the table's ``e1``: ``c0`` = twist, ``c1, c2`` = swing
+   rotation vector . ``e2``, ``e3``, in degrees; ``c0`` and the swing vector are unwrapped over
+   time so that no channel jumps by 360 degrees;
+3. ``theta = s * (w . c) + delta`` per channel (``s`` the per-side sign);
+4. the causal filter of ``core.filters`` (Butterworth 6 Hz by default).
+
+Bad input never raises out of ``update``: the frame comes back with ``valid=False``, NaN angles
+and a ``reason``; the stream goes on. A stream that lacks a segment the table needs, or a bad
+rest pose, is refused when the extractor is built (``ValueError``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from core.filters import FilterInfo, FilterSpec, filter_series, make_filter
+from core.pelvis import HeadingRemoval, PelvisSpec, TravelDirection, relative_yaw_deg
+from core.rotations import (
+    AxisDecomposition,
+    Components,
+    RotationReport,
+    check_rotation_matrices,
+    check_unit_vector,
+    inspect_rotations,
+    orthonormalize,
+)
+from core.tables import Channel, Table
+
+__all__ = ["AngleExtractor", "AngleFrame", "AngleSeries", "extract_batch", "joint_components"]
+
+Float = NDArray[np.float64]
+Bool = NDArray[np.bool_]
+_DEG = 180.0 / math.pi
+
+
+@dataclass(frozen=True, slots=True)
+class AngleFrame:
+    """One output frame: ``angles [K]`` in degrees in ``channels`` order, NaN where undefined."""
+
+    t: float
+    angles: Float
+    valid: bool
+    reason: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class AngleSeries:
+    """A whole recording's output: ``angles [T, K]`` degrees, ``valid [T]``, ``reasons [T]``."""
+
+    t: Float
+    angles: Float
+    valid: Bool
+    reasons: list[str | None]
+    channels: tuple[Channel, ...]
+    filter: FilterInfo
+
+    def frame(self, i: int) -> AngleFrame:
+        return AngleFrame(float(self.t[i]), self.angles[i], bool(self.valid[i]), self.reasons[i])
+
+
+@dataclass(frozen=True, slots=True)
+class _Plan:
+    """A table compiled for one stream's segment layout; rows = (joint, side) pairs."""
+
+    parent: NDArray[np.intp]  # [N] segment index of each row's parent (root: its own child)
+    child: NDArray[np.intp]  # [N]
+    kernel: AxisDecomposition  # decomposes Q @ rest_local^T about e1, projects on e2, e3
+    e23: Float  # [N, 3, 2]
+    weights: Float  # [K, 3N] signed weights, one row per channel
+    offsets: Float  # [K]
+    needed: NDArray[np.intp]  # segment indices the table reads
+    needed_names: tuple[str, ...]
+    root_row: int | None
+    root_segment: int
+    heading: HeadingRemoval
+    forward_local: Float  # [3]
+    up: Float  # [3]
+    yaw_channel: int | None
+    yaw_sign: float
+    yaw_offset: float
+    n_segments: int
+
+
+def _compile(table: Table, segments: Sequence[str], rest: Float, up: Float) -> _Plan:
+    index = {name: i for i, name in enumerate(segments)}
+    missing = [n for n in table.segment_names if n not in index]
+    if missing:
+        raise ValueError(f"stream lacks segment(s) {missing} that table {table.id!r} needs; "
+                         f"it has {list(segments)}")
+    parent: list[int] = []
+    child: list[int] = []
+    rest_local: list[Float] = []
+    e1, e2, e3 = [], [], []
+    n_rows = sum(len(j.sides) for j in table.joints)
+    weights = np.zeros((len(table.channels), 3 * n_rows))
+    offsets = np.zeros(len(table.channels))
+    root_row, yaw = None, None
+    k = 0  # channel index, in table.channels order
+    for joint in table.joints:
+        for side in joint.sides:
+            row = len(parent)
+            c = index[joint.child[side]]
+            p_name = joint.parent[side]
+            p = c if p_name is None else index[p_name]
+            if p_name is None:
+                root_row = row
+                rest_local.append(np.eye(3))
+            else:
+                rest_local.append(rest[p].T @ rest[c])
+            parent.append(p)
+            child.append(c)
+            e1.append(joint.e1)
+            e2.append(joint.e2)
+            e3.append(joint.e3)
+            for ch in joint.channels:
+                sign = float(ch.sign[side])
+                if ch.source == "travel_yaw":
+                    yaw = (k, sign, ch.offset_deg)
+                else:
+                    weights[k, 3 * row : 3 * row + 3] = sign * np.asarray(ch.weights)
+                    offsets[k] = ch.offset_deg
+                k += 1
+    root_seg = child[root_row] if root_row is not None else 0
+    needed = sorted({index[n] for n in table.segment_names})
+    kernel = AxisDecomposition(e1, e2, e3, np.swapaxes(np.array(rest_local), -1, -2), degrees=True)
+    return _Plan(
+        parent=np.array(parent, dtype=np.intp),
+        child=np.array(child, dtype=np.intp),
+        kernel=kernel,
+        e23=kernel.e23,
+        weights=weights,
+        offsets=offsets,
+        needed=np.array(needed, dtype=np.intp),
+        needed_names=tuple(segments[i] for i in needed),
+        root_row=root_row,
+        root_segment=root_seg,
+        heading=HeadingRemoval(up, rest[root_seg].T @ up),
+        forward_local=np.asarray(table.skeleton.pelvis_forward, dtype=np.float64),
+        up=up,
+        yaw_channel=None if yaw is None else yaw[0],
+        yaw_sign=0.0 if yaw is None else yaw[1],
+        yaw_offset=0.0 if yaw is None else yaw[2],
+        n_segments=len(segments),
+    )
+
+
+def _components(plan: _Plan, R: Float) -> Components:
+    """Swing-twist components (degrees) of every row from world rotations ``R [..., J, 3, 3]``.
+
+    Row motion: ``R_local = R_P^T R_C`` then ``R_motion = R_local R_rest_local^T`` (the kernel
+    applies the rest factor); the root row is the pelvis without heading (``HeadingRemoval``).
+    """
+    Q = np.swapaxes(R[..., plan.parent, :, :], -1, -2) @ R[..., plan.child, :, :]
+    if plan.root_row is not None:
+        Q[..., plan.root_row, :, :] = plan.heading(R[..., plan.root_segment, :, :])
+    return plan.kernel(Q)
+
+
+def _combine(plan: _Plan, twist: Float, proj: Float) -> Float:
+    """``theta [..., K]`` from unwrapped twist ``[..., N]`` and swing projections ``[..., N, 2]``."""
+    comps = np.concatenate([twist[..., None], proj], axis=-1).reshape((*twist.shape[:-1], -1))
+    theta: Float = comps @ plan.weights.T + plan.offsets
+    return theta
+
+
+def joint_components(table: Table, R: ArrayLike, *, segments: Sequence[str],
+                     rest: ArrayLike | None = None, up: ArrayLike | None = None) -> Float:
+    """Raw components ``c [..., N, 3]`` (degrees, not unwrapped) per (joint, side) row.
+
+    For calibration: no validation, filtering or combination. Rows follow ``table.joints``
+    with sides r then l.
+    """
+    plan = _compile(table, segments, *_rest_and_up(table, segments, rest, up))
+    comps = _components(plan, np.asarray(R, dtype=np.float64))
+    out: Float = np.concatenate([comps.twist[..., None], comps.proj], axis=-1)
+    return out
+
+
+def _rest_and_up(
+    table: Table, segments: Sequence[str], rest: ArrayLike | None, up: ArrayLike | None
+) -> tuple[Float, Float]:
+    if rest is None:
+        if table.skeleton.rest_pose == "from_stream":
+            raise ValueError(f"table {table.id!r} ({table.body_model}) needs the body model's "
+                             "rest pose from the stream: pass rest=[J, 3, 3] world rotations")
+        rest_arr = np.broadcast_to(np.eye(3), (len(segments), 3, 3)).copy()
+    else:
+        rest_arr = check_rotation_matrices(rest, name="rest")
+        if rest_arr.shape != (len(segments), 3, 3):
+            raise ValueError(f"rest: expected shape [{len(segments)}, 3, 3] (one per stream "
+                             f"segment), got {list(rest_arr.shape)}")
+    up_vec = check_unit_vector(table.skeleton.up if up is None else up, name="up", tol=1e-3)
+    return rest_arr, up_vec
+
+
+class _Unwrap:
+    """Continuity of the twist angles and swing vectors over time (degrees).
+
+    Twist: ``c0 + 360 k`` with the integer ``k`` stepped whenever the raw twist jumps by more
+    than half a turn. Swing: the rotation vector ``phi`` continues on the branch
+    ``phi + 360 m n`` (``n`` its direction) nearest the previous continued vector; the branch
+    can only change while a swing is beyond 90 degrees, so below that nothing is computed.
+    Restarts after a gap longer than ``max_gap_s``.
+    """
+
+    def __init__(self, max_gap_s: float, e23: Float) -> None:
+        self.max_gap_s = max_gap_s
+        self.e23 = e23
+        self.last_t = -math.inf
+        self.raw_twist = np.zeros(0)
+        self.k = np.zeros(0)
+        self.k_nonzero = False
+        self.swing = np.zeros(0)
+        self.swing_big = False
+
+    def update(self, t: float, c: Components) -> tuple[Float, Float]:
+        """Unwrapped ``(twist [N], proj [N, 2])`` for this frame's raw components."""
+        if t - self.last_t > self.max_gap_s:
+            self.k = np.zeros_like(c.twist)
+            self.k_nonzero = False
+            twist, proj, swing = c.twist, c.proj, c.swing
+            big = bool(c.angle.max() > 90.0)
+        else:
+            d = self.raw_twist - c.twist
+            if np.abs(d).max() >= 180.0:
+                self.k = self.k + np.rint(d / 360.0)
+                self.k_nonzero = bool(self.k.any())
+            twist = c.twist + 360.0 * self.k if self.k_nonzero else c.twist
+            big = bool(c.angle.max() > 90.0)
+            if big or self.swing_big:
+                swing, proj = _continue_swing(c.swing, c.angle, c.proj, self.swing, self.e23)
+                big = big or bool((np.linalg.norm(swing, axis=-1) > 90.0).any())
+            else:
+                swing, proj = c.swing, c.proj
+        self.last_t, self.raw_twist, self.swing, self.swing_big = t, c.twist, swing, big
+        return twist, proj
+
+
+def _continue_swing(
+    swing: Float, angle: Float, proj: Float, prev: Float, e23: Float
+) -> tuple[Float, Float]:
+    """Swing vectors ``[..., 3]`` on the branch nearest ``prev``, and their projections."""
+    a = angle[..., None]
+    n = np.where(a > 1e-9, swing / np.where(a > 1e-9, a, 1.0), 0.0)
+    shift = 360.0 * np.rint(np.einsum("...i,...i->...", prev - swing, n) / 360.0)[..., None]
+    return swing + shift * n, proj + shift * (n[..., None, :] @ e23)[..., 0, :]
+
+
+class _YawUnwrap:
+    """Continuity of the pelvis-rotation surrogate; restarts after NaN or a long gap."""
+
+    __slots__ = ("cont", "last_t", "max_gap_s", "raw")
+
+    def __init__(self, max_gap_s: float) -> None:
+        self.max_gap_s = max_gap_s
+        self.last_t = -math.inf
+        self.raw = math.nan
+        self.cont = math.nan
+
+    def update(self, t: float, yaw: float) -> float:
+        if math.isnan(yaw):
+            self.raw = self.cont = math.nan
+            return yaw
+        if math.isnan(self.raw) or t - self.last_t > self.max_gap_s:
+            cont = yaw
+        else:
+            d = yaw - self.raw
+            cont = self.cont + (d - 360.0 * round(d / 360.0))
+        self.last_t, self.raw, self.cont = t, yaw, cont
+        return cont
+
+
+@dataclass(slots=True)
+class _Inputs:
+    R: Float
+    t: float
+    root: tuple[float, float, float] | None
+    reason: str | None = None
+
+
+class AngleExtractor:
+    """Stateful clinical-angle extraction for one stream (one person, one segment layout).
+
+    Args:
+        table: the calibration table (``core.tables.load_table``).
+        segments: the stream's segment names, in the order of its rotation arrays.
+        rest: the body model's rest pose as world rotations ``[J, 3, 3]`` in the same world
+            frame as the stream; required when the skeleton says ``rest_pose: from_stream``,
+            identity otherwise.
+        up: world up axis of the stream ``[3]``; default the skeleton's.
+        filter: the smoothing (``FilterSpec(kind="none")`` switches it off).
+        pelvis: settings of the pelvis-rotation surrogate.
+        check_inputs: validate every rotation (finite, det > 0, orthonormal). Switch off only
+            when the producer is known to emit valid rotations; shapes and times are always
+            checked.
+
+    ``channels`` describes the outputs; ``update`` returns an ``AngleFrame`` per call.
+    """
+
+    def __init__(
+        self,
+        table: Table,
+        *,
+        segments: Sequence[str],
+        rest: ArrayLike | None = None,
+        up: ArrayLike | None = None,
+        filter: FilterSpec | None = None,
+        pelvis: PelvisSpec | None = None,
+        check_inputs: bool = True,
+    ) -> None:
+        self.table = table
+        self.segments = tuple(segments)
+        rest_arr, up_vec = _rest_and_up(table, self.segments, rest, up)
+        self._plan = _compile(table, self.segments, rest_arr, up_vec)
+        self.channels: tuple[Channel, ...] = table.channels
+        self.filter_spec = filter or FilterSpec()
+        self.pelvis_spec = pelvis or PelvisSpec()
+        self.check_inputs = check_inputs
+        self._up = (float(up_vec[0]), float(up_vec[1]), float(up_vec[2]))
+        self._nan = np.full(len(self.channels), np.nan)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all history (filter, unwrapping, travel): the next frame starts afresh."""
+        self._filter = make_filter(self.filter_spec, len(self.channels))
+        self._unwrap = _Unwrap(self.filter_spec.max_gap_s, self._plan.e23)
+        self._yaw_unwrap = _YawUnwrap(self.filter_spec.max_gap_s)
+        self._travel = TravelDirection(self.pelvis_spec, self._up)
+        self._last_t = -math.inf
+
+    def filter_info(self) -> FilterInfo:
+        """The filter's state for the stream's metadata (effective cut-off, clamping)."""
+        return self._filter.info()
+
+    def update(self, R: ArrayLike, t: float, root: ArrayLike | None = None) -> AngleFrame:
+        """Angles for one frame: world rotations ``R [J, 3, 3]`` (seg2world) in the stream's
+        segment order, capture time ``t`` in seconds (strictly increasing), optional root /
+        centre-of-mass position ``root [3]`` in metres (world frame)."""
+        inputs = self._read(R, t, root)
+        if inputs.reason is not None:
+            time_ok = inputs.t > self._last_t and math.isfinite(inputs.t)
+            if time_ok:
+                self._last_t = inputs.t
+                self._filter.update(inputs.t, self._nan)
+            return AngleFrame(inputs.t, self._nan.copy(), False, inputs.reason)
+        self._last_t = inputs.t
+        plan = self._plan
+        twist, proj = self._unwrap.update(inputs.t, _components(plan, inputs.R))
+        theta = _combine(plan, twist, proj)
+        if plan.yaw_channel is not None:
+            theta[plan.yaw_channel] = self._yaw(inputs)
+        return AngleFrame(inputs.t, self._filter.update(inputs.t, theta), True, None)
+
+    def _yaw(self, inputs: _Inputs) -> float:
+        plan = self._plan
+        velocity = self._travel.update(inputs.t, inputs.root)
+        forward = inputs.R[plan.root_segment] @ plan.forward_local
+        yaw = relative_yaw_deg((float(forward[0]), float(forward[1]), float(forward[2])),
+                               velocity, self._up, self.pelvis_spec.min_speed_m_s)
+        yaw = self._yaw_unwrap.update(inputs.t, yaw)
+        return plan.yaw_sign * yaw + plan.yaw_offset
+
+    def _read(self, R: ArrayLike, t: float, root: ArrayLike | None) -> _Inputs:
+        """Validate one frame's inputs; never raises, sets ``reason`` instead."""
+        J = self._plan.n_segments
+        try:
+            t_val = float(t)
+        except (TypeError, ValueError):
+            return _Inputs(np.empty(0), math.nan, None, f"t: expected seconds as a number, got {t!r}")
+        try:
+            R_arr = np.asarray(R, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            return _Inputs(np.empty(0), t_val, None, f"R: expected numbers ({exc})")
+        if R_arr.shape != (J, 3, 3):
+            return _Inputs(R_arr, t_val, None,
+                           f"R: expected shape [{J}, 3, 3], got {list(R_arr.shape)}")
+        if not math.isfinite(t_val):
+            return _Inputs(R_arr, t_val, None, f"t: expected a finite time, got {t_val}")
+        if t_val <= self._last_t:
+            return _Inputs(R_arr, t_val, None, f"t: {t_val:.6f} s is not after the previous "
+                           f"frame ({self._last_t:.6f} s)")
+        root_vec, reason = _read_root(root)
+        if reason is not None:
+            return _Inputs(R_arr, t_val, None, reason)
+        if self.check_inputs:
+            needed = self._plan.needed
+            report = inspect_rotations(R_arr[needed])
+            if report.bad.any():
+                return _Inputs(R_arr, t_val, None, _defect_reason(self._plan, report))
+            if report.near.any():
+                R_arr = R_arr.copy()
+                R_arr[needed[report.near]] = orthonormalize(R_arr[needed[report.near]])
+        return _Inputs(R_arr, t_val, root_vec)
+
+
+def _read_root(root: ArrayLike | None) -> tuple[tuple[float, float, float] | None, str | None]:
+    """``(root, reason)``: None for absent or non-finite roots; a reason for a malformed one."""
+    if root is None:
+        return None, None
+    try:
+        arr = np.asarray(root, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        return None, f"root: expected 3 numbers ({exc})"
+    if arr.shape != (3,):
+        return None, f"root: expected shape [3], got {list(arr.shape)}"
+    if not np.isfinite(arr).all():
+        return None, None
+    return (float(arr[0]), float(arr[1]), float(arr[2])), None
+
+
+def _defect_reason(plan: _Plan, report: RotationReport) -> str:
+    """``"segment LeftFoot: missing (all values NaN)"`` etc., for one frame's report."""
+    names = [plan.needed_names[i] for i in np.flatnonzero(report.bad)]
+    return "segment " + "; ".join(f"{n}: {w}" for n, w in zip(names, report.reasons, strict=True))
+
+
+# -- batch -----------------------------------------------------------------------------------
+
+
+def extract_batch(
+    table: Table,
+    R: ArrayLike,
+    t: ArrayLike,
+    *,
+    segments: Sequence[str],
+    root: ArrayLike | None = None,
+    rest: ArrayLike | None = None,
+    up: ArrayLike | None = None,
+    filter: FilterSpec | None = None,
+    pelvis: PelvisSpec | None = None,
+    check_inputs: bool = True,
+) -> AngleSeries:
+    """``AngleExtractor.update`` over a whole recording: ``R [T, J, 3, 3]``, ``t [T]``,
+    optional ``root [T, 3]``; same arguments, same results, vectorised over time.
+
+    Raises ``ValueError`` only for arrays of the wrong overall shape; bad frames are rejected
+    per frame with the same reasons as the streaming path.
+    """
+    ex = AngleExtractor(table, segments=segments, rest=rest, up=up, filter=filter,
+                        pelvis=pelvis, check_inputs=check_inputs)
+    plan, spec = ex._plan, ex.filter_spec
+    R_arr = np.asarray(R, dtype=np.float64)
+    t_arr = np.asarray(t, dtype=np.float64)
+    T, J = len(t_arr), plan.n_segments
+    if t_arr.ndim != 1 or R_arr.shape != (T, J, 3, 3):
+        raise ValueError(f"expected R [T, {J}, 3, 3] and t [T], got R {list(R_arr.shape)} "
+                         f"and t {list(t_arr.shape)}")
+    root_arr = None if root is None else np.asarray(root, dtype=np.float64)
+    if root_arr is not None and root_arr.shape != (T, 3):
+        raise ValueError(f"root: expected shape [{T}, 3], got {list(root_arr.shape)}")
+    reasons: list[str | None] = [None] * T
+    time_ok = _increasing(t_arr)
+    for i in np.flatnonzero(~time_ok):
+        prev = np.max(t_arr[:i][time_ok[:i]]) if time_ok[:i].any() else -math.inf
+        reasons[i] = (f"t: expected a finite time, got {t_arr[i]}" if not math.isfinite(t_arr[i])
+                      else f"t: {t_arr[i]:.6f} s is not after the previous frame ({prev:.6f} s)")
+    valid = time_ok.copy()
+    if check_inputs:
+        report = inspect_rotations(R_arr[:, plan.needed])
+        bad_frames = report.bad.any(axis=1) & valid
+        for i in np.flatnonzero(bad_frames):
+            reasons[i] = _defect_reason(plan, report.frame(int(i)))
+        valid &= ~bad_frames
+        near = report.near & valid[:, None]
+        if near.any():
+            R_arr = R_arr.copy()
+            fi, si = np.nonzero(near)
+            R_arr[fi, plan.needed[si]] = orthonormalize(R_arr[fi, plan.needed[si]])
+    theta = np.full((T, len(ex.channels)), np.nan)
+    vi = np.flatnonzero(valid)
+    if len(vi):
+        comps = _components(plan, R_arr[vi])
+        twist, proj = _unwrap_series(t_arr[vi], comps, plan.e23, spec.max_gap_s)
+        theta[vi] = _combine(plan, twist, proj)
+        if plan.yaw_channel is not None:
+            theta[vi, plan.yaw_channel] = _yaw_series(ex, t_arr[vi], R_arr[vi], root_arr, vi)
+    y = np.full_like(theta, np.nan)
+    y[time_ok], info = filter_series(spec, t_arr[time_ok], theta[time_ok])
+    return AngleSeries(t_arr, y, valid, reasons, ex.channels, info)
+
+
+def _increasing(t: Float) -> Bool:
+    """Frames whose time is finite and after every earlier finite time."""
+    finite = np.isfinite(t)
+    prev_max = np.maximum.accumulate(np.where(finite, t, -np.inf))
+    prev_max = np.concatenate(([-np.inf], prev_max[:-1]))
+    out: Bool = finite & (t > prev_max)
+    return out
+
+
+def _unwrap_series(t: Float, c: Components, e23: Float, max_gap_s: float) -> tuple[Float, Float]:
+    """``_Unwrap.update`` over the valid frames ``[T', N]``, restarting after long gaps."""
+    gaps = np.diff(t, prepend=-np.inf)
+    starts = np.flatnonzero(gaps > max_gap_s)
+    ends = np.append(starts[1:], len(t))
+    twist, proj, swing = c.twist.copy(), c.proj.copy(), c.swing.copy()
+    for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
+        steps = np.rint((c.twist[s : e - 1] - c.twist[s + 1 : e]) / 360.0)
+        k = np.cumsum(np.concatenate([np.zeros((1, c.twist.shape[1])), steps]), axis=0)
+        twist[s:e] = c.twist[s:e] + 360.0 * k
+        big = c.angle[s:e] > 90.0  # the swing branch can only change beyond 90 degrees
+        for row in np.flatnonzero(big.any(axis=0)).tolist():
+            for i in range(max(s + int(np.argmax(big[:, row])), s + 1), e):
+                swing[i, row], proj[i, row] = _continue_swing(
+                    c.swing[i, row], c.angle[i, row], c.proj[i, row], swing[i - 1, row], e23[row])
+    return twist, proj
+
+
+def _yaw_series(ex: AngleExtractor, t: Float, R: Float, root: Float | None,
+                frames: NDArray[np.intp]) -> Float:
+    plan = ex._plan
+    travel = TravelDirection(ex.pelvis_spec, ex._up)
+    unwrap = _YawUnwrap(ex.filter_spec.max_gap_s)
+    forward = R[:, plan.root_segment] @ plan.forward_local
+    out = np.empty(len(t))
+    for i, (ti, f) in enumerate(zip(t.tolist(), forward.tolist(), strict=True)):
+        r = None if root is None else _read_root(root[frames[i]])[0]
+        v = travel.update(ti, r)
+        yaw = relative_yaw_deg((f[0], f[1], f[2]), v, ex._up, ex.pelvis_spec.min_speed_m_s)
+        out[i] = plan.yaw_sign * unwrap.update(ti, yaw) + plan.yaw_offset
+    return out
