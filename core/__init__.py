@@ -1,0 +1,56 @@
+"""Direct clinical joint-angle extraction from body-model rotation matrices (pure numpy).
+
+The method of Kardolus et al.: per joint, ``R_motion = R_parent^T R_child R_rest_local^T``,
+swing-twist about three table axes, ``theta = s (w . c) + delta``, a causal 6 Hz low-pass; the
+pelvis without its heading, its rotation from the direction of travel. Conventions are stated
+once in ``core.rotations`` and docs/conventions.md. Nothing here touches a camera, a socket or
+a clock; only ``core.tables``, ``core.recording`` and ``core.motfile`` read or write files.
+"""
+
+from core.extractor import AngleExtractor, AngleFrame, AngleSeries, extract_batch, joint_components
+from core.filters import FilterInfo, FilterSpec, filter_series, make_filter
+from core.motfile import MotionTable, read_mot, write_csv, write_mot
+from core.pelvis import PelvisSpec
+from core.recording import Recording, RecordingError, load_recording, save_recording
+from core.rotations import (
+    AxisDecomposition,
+    check_rotation_matrices,
+    matrix_from_quaternion,
+    orthonormalize,
+    quaternion_from_matrix,
+    swing_twist,
+)
+from core.tables import Channel, SchemaError, Skeleton, Table, load_skeleton, load_table
+
+__all__ = [
+    "AngleExtractor",
+    "AngleFrame",
+    "AngleSeries",
+    "AxisDecomposition",
+    "Channel",
+    "FilterInfo",
+    "FilterSpec",
+    "MotionTable",
+    "PelvisSpec",
+    "Recording",
+    "RecordingError",
+    "SchemaError",
+    "Skeleton",
+    "Table",
+    "check_rotation_matrices",
+    "extract_batch",
+    "filter_series",
+    "joint_components",
+    "load_recording",
+    "load_skeleton",
+    "load_table",
+    "make_filter",
+    "matrix_from_quaternion",
+    "orthonormalize",
+    "quaternion_from_matrix",
+    "read_mot",
+    "save_recording",
+    "swing_twist",
+    "write_csv",
+    "write_mot",
+]

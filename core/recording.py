@@ -1,0 +1,149 @@
+"""Rotation recordings on disk: the ``.npz`` format every estimator path can write.
+
+Keys (``numpy.savez``; loaded with ``allow_pickle=False``):
+
+========== ============ ========================================================================
+key        shape        meaning
+========== ============ ========================================================================
+R          [T, J, 3, 3] world rotation of each segment (seg2world, float32 or float64); NaN for a
+                        segment or frame the estimator did not produce
+t          [T]          capture time in seconds (float64), strictly increasing
+segments   [J]          segment names (unicode strings), the stream's layout of ``R``
+root       [T, 3]       optional: root / centre-of-mass position in metres, world frame
+rest       [J, 3, 3]    optional: the body model's rest pose as world rotations
+up         [3]          optional: the world up axis, when it differs from the skeleton's
+body_model []           optional: body model name (e.g. ``SOMA``), to pick a table
+source     []           optional: free text on where the recording came from
+========== ============ ========================================================================
+
+Errors raise ``RecordingError`` naming the file and key.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["Recording", "RecordingError", "load_recording", "save_recording"]
+
+Float = NDArray[np.float64]
+_KEYS = ("R", "t", "segments", "root", "rest", "up", "body_model", "source")
+
+
+class RecordingError(ValueError):
+    """A recording file is unreadable or does not follow the format; names file and key."""
+
+
+@dataclass(frozen=True, slots=True)
+class Recording:
+    """A rotation recording in memory (see the module docstring for shapes and units)."""
+
+    R: Float
+    t: Float
+    segments: tuple[str, ...]
+    root: Float | None = None
+    rest: Float | None = None
+    up: Float | None = None
+    body_model: str | None = None
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        _validate(self, "recording")
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.t)
+
+
+def _fail(doc: str, key: str, message: str) -> RecordingError:
+    return RecordingError(f"{doc}: {key}: {message}")
+
+
+def _validate(rec: Recording, doc: str) -> None:
+    T = len(rec.t)
+    J = len(rec.segments)
+    if rec.t.ndim != 1:
+        raise _fail(doc, "t", f"expected shape [T], got {list(rec.t.shape)}")
+    if rec.R.shape != (T, J, 3, 3):
+        raise _fail(doc, "R", f"expected shape [T, J, 3, 3] = [{T}, {J}, 3, 3] "
+                    f"(T from t, J from segments), got {list(rec.R.shape)}")
+    if len(set(rec.segments)) != J:
+        dup = sorted({s for s in rec.segments if rec.segments.count(s) > 1})
+        raise _fail(doc, "segments", f"duplicate names {dup}")
+    if rec.root is not None and rec.root.shape != (T, 3):
+        raise _fail(doc, "root", f"expected shape [{T}, 3], got {list(rec.root.shape)}")
+    if rec.rest is not None and rec.rest.shape != (J, 3, 3):
+        raise _fail(doc, "rest", f"expected shape [{J}, 3, 3], got {list(rec.rest.shape)}")
+    if rec.up is not None and rec.up.shape != (3,):
+        raise _fail(doc, "up", f"expected shape [3], got {list(rec.up.shape)}")
+
+
+def load_recording(path: str | Path) -> Recording:
+    """Read and validate a recording (``allow_pickle=False``: no code runs on load)."""
+    p = Path(path)
+    try:
+        with np.load(p, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except FileNotFoundError:
+        raise RecordingError(f"{p}: no such file") from None
+    except (ValueError, OSError, zipfile.BadZipFile) as exc:
+        raise RecordingError(f"{p.name}: not a readable .npz recording ({exc})") from None
+    doc = p.name
+    unknown = sorted(set(arrays) - set(_KEYS))
+    if unknown:
+        raise RecordingError(f"{doc}: unknown key(s) {unknown}; known: {list(_KEYS)}")
+    for key in ("R", "t", "segments"):
+        if key not in arrays:
+            raise _fail(doc, key, "required key is missing")
+
+    def floats(key: str) -> Float | None:
+        if key not in arrays:
+            return None
+        a = arrays[key]
+        if not np.issubdtype(a.dtype, np.number):
+            raise _fail(doc, key, f"expected numbers, got dtype {a.dtype}")
+        out: Float = a.astype(np.float64)
+        return out
+
+    def text(key: str) -> str | None:
+        if key not in arrays:
+            return None
+        a = arrays[key]
+        if a.dtype.kind != "U" or a.ndim != 0:
+            raise _fail(doc, key, f"expected a string, got dtype {a.dtype} shape {list(a.shape)}")
+        return str(a)
+
+    seg = arrays["segments"]
+    if seg.dtype.kind != "U" or seg.ndim != 1:
+        raise _fail(doc, "segments", f"expected [J] strings, got dtype {seg.dtype} shape "
+                    f"{list(seg.shape)}")
+    rec_R, rec_t = floats("R"), floats("t")
+    assert rec_R is not None and rec_t is not None
+    try:
+        return Recording(R=rec_R, t=rec_t, segments=tuple(str(s) for s in seg),
+                         root=floats("root"), rest=floats("rest"), up=floats("up"),
+                         body_model=text("body_model"), source=text("source") or "")
+    except RecordingError as exc:
+        raise RecordingError(str(exc).replace("recording:", f"{doc}:", 1)) from None
+
+
+def save_recording(path: str | Path, rec: Recording, *, float32: bool = False) -> None:
+    """Write ``rec`` as a compressed ``.npz``; ``float32`` halves the size of ``R``."""
+    arrays: dict[str, np.ndarray] = {
+        "R": rec.R.astype(np.float32 if float32 else np.float64),
+        "t": rec.t.astype(np.float64),
+        "segments": np.array(rec.segments, dtype=np.str_),
+    }
+    for key in ("root", "rest", "up"):
+        value = getattr(rec, key)
+        if value is not None:
+            arrays[key] = np.asarray(value, dtype=np.float64)
+    if rec.body_model is not None:
+        arrays["body_model"] = np.array(rec.body_model, dtype=np.str_)
+    if rec.source:
+        arrays["source"] = np.array(rec.source, dtype=np.str_)
+    np.savez_compressed(Path(path), **arrays)  # type: ignore[arg-type]
