@@ -27,11 +27,19 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from core.filters import FilterInfo, FilterSpec, filter_series, make_filter
-from core.pelvis import HeadingRemoval, PelvisSpec, TravelDirection, relative_yaw_deg
+from core.pelvis import (
+    HeadingRemoval,
+    PelvisSpec,
+    TravelDirection,
+    relative_yaw_deg,
+    relative_yaw_deg_array,
+    travel_velocity_series,
+)
 from core.rotations import (
     AxisDecomposition,
     Components,
     RotationReport,
+    all_proper_rotations,
     check_rotation_matrices,
     check_unit_vector,
     inspect_rotations,
@@ -163,7 +171,10 @@ def _components(plan: _Plan, R: Float) -> Components:
     Row motion: ``R_local = R_P^T R_C`` then ``R_motion = R_local R_rest_local^T`` (the kernel
     applies the rest factor); the root row is the pelvis without heading (``HeadingRemoval``).
     """
-    Q = np.swapaxes(R[..., plan.parent, :, :], -1, -2) @ R[..., plan.child, :, :]
+    if R.ndim == 3:  # one frame
+        Q = np.swapaxes(R[plan.parent], 1, 2) @ R[plan.child]
+    else:
+        Q = np.swapaxes(R[:, plan.parent], -1, -2) @ R[:, plan.child]
     if plan.root_row is not None:
         Q[..., plan.root_row, :, :] = plan.heading(R[..., plan.root_segment, :, :])
     return plan.kernel(Q)
@@ -260,27 +271,27 @@ def _continue_swing(
 
 
 class _YawUnwrap:
-    """Continuity of the pelvis-rotation surrogate; restarts after NaN or a long gap."""
+    """Continuity of the pelvis-rotation surrogate (``yaw + 360 k``); restarts after an
+    undefined value or a gap longer than ``max_gap_s``."""
 
-    __slots__ = ("cont", "last_t", "max_gap_s", "raw")
+    __slots__ = ("k", "last_t", "max_gap_s", "raw")
 
     def __init__(self, max_gap_s: float) -> None:
         self.max_gap_s = max_gap_s
         self.last_t = -math.inf
         self.raw = math.nan
-        self.cont = math.nan
+        self.k = 0.0
 
     def update(self, t: float, yaw: float) -> float:
         if math.isnan(yaw):
-            self.raw = self.cont = math.nan
+            self.raw = math.nan
             return yaw
         if math.isnan(self.raw) or t - self.last_t > self.max_gap_s:
-            cont = yaw
+            self.k = 0.0
         else:
-            d = yaw - self.raw
-            cont = self.cont + (d - 360.0 * round(d / 360.0))
-        self.last_t, self.raw, self.cont = t, yaw, cont
-        return cont
+            self.k += round((self.raw - yaw) / 360.0)
+        self.last_t, self.raw = t, yaw
+        return yaw + 360.0 * self.k
 
 
 @dataclass(slots=True)
@@ -331,6 +342,7 @@ class AngleExtractor:
         self.check_inputs = check_inputs
         self._up = (float(up_vec[0]), float(up_vec[1]), float(up_vec[2]))
         self._nan = np.full(len(self.channels), np.nan)
+        self._all_needed = bool(np.array_equal(self._plan.needed, np.arange(len(self.segments))))
         self.reset()
 
     def reset(self) -> None:
@@ -397,7 +409,10 @@ class AngleExtractor:
             return _Inputs(R_arr, t_val, None, reason)
         if self.check_inputs:
             needed = self._plan.needed
-            report = inspect_rotations(R_arr[needed])
+            sub = R_arr if self._all_needed else R_arr[needed]
+            if all_proper_rotations(sub):
+                return _Inputs(R_arr, t_val, root_vec)
+            report = inspect_rotations(sub)
             if report.bad.any():
                 return _Inputs(R_arr, t_val, None, _defect_reason(self._plan, report))
             if report.near.any():
@@ -416,9 +431,10 @@ def _read_root(root: ArrayLike | None) -> tuple[tuple[float, float, float] | Non
         return None, f"root: expected 3 numbers ({exc})"
     if arr.shape != (3,):
         return None, f"root: expected shape [3], got {list(arr.shape)}"
-    if not np.isfinite(arr).all():
+    x, y, z = arr.tolist()
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
         return None, None
-    return (float(arr[0]), float(arr[1]), float(arr[2])), None
+    return (x, y, z), None
 
 
 def _defect_reason(plan: _Plan, report: RotationReport) -> str:
@@ -462,18 +478,22 @@ def extract_batch(
     if root_arr is not None and root_arr.shape != (T, 3):
         raise ValueError(f"root: expected shape [{T}, 3], got {list(root_arr.shape)}")
     reasons: list[str | None] = [None] * T
-    time_ok = _increasing(t_arr)
-    for i in np.flatnonzero(~time_ok):
-        prev = np.max(t_arr[:i][time_ok[:i]]) if time_ok[:i].any() else -math.inf
+    time_ok, prev_max = _increasing(t_arr)
+    for i in np.flatnonzero(~time_ok).tolist():
         reasons[i] = (f"t: expected a finite time, got {t_arr[i]}" if not math.isfinite(t_arr[i])
-                      else f"t: {t_arr[i]:.6f} s is not after the previous frame ({prev:.6f} s)")
+                      else f"t: {t_arr[i]:.6f} s is not after the previous frame ({prev_max[i]:.6f} s)")
     valid = time_ok.copy()
     if check_inputs:
-        report = inspect_rotations(R_arr[:, plan.needed])
-        bad_frames = report.bad.any(axis=1) & valid
-        for i in np.flatnonzero(bad_frames):
-            reasons[i] = _defect_reason(plan, report.frame(int(i)))
-        valid &= ~bad_frames
+        all_needed = np.array_equal(plan.needed, np.arange(J))
+        report = inspect_rotations(R_arr if all_needed else R_arr[:, plan.needed])
+        if report.bad.any():
+            bad_frames = report.bad.any(axis=1) & valid
+            starts = np.concatenate(([0], np.cumsum(report.bad.sum(axis=1))))
+            for i in np.flatnonzero(bad_frames).tolist():
+                frame = RotationReport(report.bad[i], report.near[i],
+                                       report.reasons[starts[i] : starts[i + 1]])
+                reasons[i] = _defect_reason(plan, frame)
+            valid &= ~bad_frames
         near = report.near & valid[:, None]
         if near.any():
             R_arr = R_arr.copy()
@@ -481,24 +501,33 @@ def extract_batch(
             R_arr[fi, plan.needed[si]] = orthonormalize(R_arr[fi, plan.needed[si]])
     theta = np.full((T, len(ex.channels)), np.nan)
     vi = np.flatnonzero(valid)
+    every = len(vi) == T
     if len(vi):
-        comps = _components(plan, R_arr[vi])
-        twist, proj = _unwrap_series(t_arr[vi], comps, plan.e23, spec.max_gap_s)
-        theta[vi] = _combine(plan, twist, proj)
+        R_valid, t_valid = (R_arr, t_arr) if every else (R_arr[vi], t_arr[vi])
+        twist, proj = _unwrap_series(t_valid, _components(plan, R_valid), plan.e23, spec.max_gap_s)
+        theta_valid = _combine(plan, twist, proj)
         if plan.yaw_channel is not None:
-            theta[vi, plan.yaw_channel] = _yaw_series(ex, t_arr[vi], R_arr[vi], root_arr, vi)
-    y = np.full_like(theta, np.nan)
-    y[time_ok], info = filter_series(spec, t_arr[time_ok], theta[time_ok])
+            theta_valid[:, plan.yaw_channel] = _yaw_series(ex, t_valid, R_valid, root_arr, vi)
+        if every:
+            theta = theta_valid
+        else:
+            theta[vi] = theta_valid
+    if time_ok.all():
+        y, info = filter_series(spec, t_arr, theta)
+    else:
+        y = np.full_like(theta, np.nan)
+        y[time_ok], info = filter_series(spec, t_arr[time_ok], theta[time_ok])
     return AngleSeries(t_arr, y, valid, reasons, ex.channels, info)
 
 
-def _increasing(t: Float) -> Bool:
-    """Frames whose time is finite and after every earlier finite time."""
+def _increasing(t: Float) -> tuple[Bool, Float]:
+    """Frames whose time is finite and after every earlier finite time, and per frame the
+    latest earlier time (-inf for the first)."""
     finite = np.isfinite(t)
     prev_max = np.maximum.accumulate(np.where(finite, t, -np.inf))
     prev_max = np.concatenate(([-np.inf], prev_max[:-1]))
     out: Bool = finite & (t > prev_max)
-    return out
+    return out, prev_max
 
 
 def _unwrap_series(t: Float, c: Components, e23: Float, max_gap_s: float) -> tuple[Float, Float]:
@@ -521,14 +550,21 @@ def _unwrap_series(t: Float, c: Components, e23: Float, max_gap_s: float) -> tup
 
 def _yaw_series(ex: AngleExtractor, t: Float, R: Float, root: Float | None,
                 frames: NDArray[np.intp]) -> Float:
+    """``AngleExtractor._yaw`` over the valid frames, vectorised."""
     plan = ex._plan
-    travel = TravelDirection(ex.pelvis_spec, ex._up)
-    unwrap = _YawUnwrap(ex.filter_spec.max_gap_s)
+    if root is None:
+        velocity = np.full((len(t), 3), np.nan)
+    else:
+        roots = root if len(frames) == len(root) else root[frames]
+        velocity = travel_velocity_series(t, roots, ex.pelvis_spec, ex._up)
     forward = R[:, plan.root_segment] @ plan.forward_local
-    out = np.empty(len(t))
-    for i, (ti, f) in enumerate(zip(t.tolist(), forward.tolist(), strict=True)):
-        r = None if root is None else _read_root(root[frames[i]])[0]
-        v = travel.update(ti, r)
-        yaw = relative_yaw_deg((f[0], f[1], f[2]), v, ex._up, ex.pelvis_spec.min_speed_m_s)
-        out[i] = plan.yaw_sign * unwrap.update(ti, yaw) + plan.yaw_offset
+    yaw = relative_yaw_deg_array(forward, velocity, ex._up, ex.pelvis_spec.min_speed_m_s)
+    # unwrap: yaw + 360 k over runs of defined values without long gaps (see _YawUnwrap)
+    defined = ~np.isnan(yaw)
+    close = np.diff(t, prepend=-np.inf) <= ex.filter_spec.max_gap_s
+    prev_ok = np.concatenate(([False], defined[:-1])) & close
+    steps = np.where(defined & prev_ok, np.rint((np.roll(yaw, 1) - yaw) / 360.0), 0.0)
+    cum = np.cumsum(steps)
+    run_start = np.maximum.accumulate(np.where(defined & prev_ok, 0, np.arange(len(t))))
+    out: Float = plan.yaw_sign * (yaw + 360.0 * (cum - cum[run_start])) + plan.yaw_offset
     return out

@@ -213,21 +213,27 @@ class ButterworthFilter(_Channels):
     def _init_state(self) -> None:
         super()._init_state()
         self.sos: Float | None = None
+        self.sections: list[tuple[float, ...]] = []
         self.zi_unit: Float | None = None
         self.zi = np.zeros(((self.spec.order + 1) // 2, 2, self.n))
+        # the finite pattern of the previous frame and its time: a frame with the same pattern
+        # within 1.5 periods is a regular step for every channel (the fast path)
+        self.pattern = np.zeros(self.n, dtype=bool)
+        self.pattern_all = False
+        self.pattern_t = -math.inf
 
     def info(self) -> FilterInfo:
         return butterworth_info(self.spec, self.rate.design)
 
     def _design(self, period: float) -> None:
         self.sos = butterworth_sos(self.spec, 1.0 / period)[0]
+        self.sections = [tuple(float(v) for v in row) for row in self.sos]
         self.zi_unit = signal.sosfilt_zi(self.sos)
 
     def _step(self, x: Float, commit: NDArray[np.bool_] | None = None) -> Float:
         """One DF-II-transposed step on all channels; state kept only where ``commit``."""
-        assert self.sos is not None
         zi = self.zi
-        for s, (b0, b1, b2, _a0, a1, a2) in enumerate(self.sos):
+        for s, (b0, b1, b2, _a0, a1, a2) in enumerate(self.sections):
             y = b0 * x + zi[s, 0]
             z0 = b1 * x - a1 * y + zi[s, 1]
             z1 = b2 * x - a2 * y
@@ -249,12 +255,23 @@ class ButterworthFilter(_Channels):
             self._design(period)
             self._restart(self.active, self.last_y)
         finite = np.isfinite(x)
-        gap = t - self.last_t
-        if period is not None and finite.all() and bool((gap <= GAP_FACTOR * period).all()):
-            y = self._step(x)  # the common case: every channel has a regular sample
+        regular = (period is not None and t - self.pattern_t <= GAP_FACTOR * period
+                   and bool((finite == self.pattern).all()))
+        self.pattern_t = t
+        if regular and self.pattern_all:  # the common case: every channel, a regular sample
+            y = self._step(x)
+            self.last_t.fill(t)
+            self.last_x[:] = x
+            self.last_y[:] = y
+            return y
+        if regular:  # the same channels as last time (e.g. pelvis_rotation undefined)
+            y = self._step(np.where(finite, x, 0.0), commit=finite)
+            y[~finite] = np.nan
             self.remember(t, finite, x, y)
             return y
-        return self._update_irregular(t, x, finite, gap, period)
+        self.pattern = finite
+        self.pattern_all = bool(finite.all())
+        return self._update_irregular(t, x, finite, t - self.last_t, period)
 
     def _update_irregular(
         self, t: float, x: Float, finite: NDArray[np.bool_], gap: Float, period: float | None
@@ -373,21 +390,42 @@ def filter_series(spec: FilterSpec, t: Float, x: Float) -> tuple[Float, FilterIn
         patterns.setdefault(finite[:, k].tobytes(), []).append(k)
     designs: dict[float, tuple[Float, Float]] = {}
     for cols in patterns.values():
-        idx = np.array(cols)
+        idx = _as_slice(np.array(cols))
         y[:, idx] = _filter_group(spec, t, x[:, idx], finite[:, cols[0]], periods, redesigns, designs)
     final = None if len(t) == 0 or math.isnan(periods[-1]) else float(periods[-1])
     return y, butterworth_info(spec, final)
 
 
 def _rate_plan(spec: FilterSpec, t: Float) -> tuple[Float, NDArray[np.bool_]]:
-    """Per frame: the design period in force (NaN before the second frame) and redesign flags."""
-    tracker = RateTracker(spec.rate_window, spec.redesign_tolerance)
-    periods = np.full(len(t), np.nan)
-    changed = np.zeros(len(t), dtype=bool)
-    for i, ti in enumerate(t.tolist()):
+    """Per frame: the design period in force (NaN before the second frame) and redesign flags.
+
+    ``RateTracker`` over the whole series: the first window frame by frame, then the medians of
+    all full windows at once and a jump from one redesign to the next.
+    """
+    n, window = len(t), spec.rate_window
+    periods = np.full(n, np.nan)
+    changed = np.zeros(n, dtype=bool)
+    tracker = RateTracker(window, spec.redesign_tolerance)
+    head = min(n, window + 1)  # frames whose window is not yet full, and the one that fills it
+    for i, ti in enumerate(t[:head].tolist()):
         p, changed[i] = tracker.observe(ti)
         if p is not None:
             periods[i] = p
+    if n <= head:
+        return periods, changed
+    windows = np.lib.stride_tricks.sliding_window_view(np.diff(t), window)[1:]
+    medians = np.partition(windows, window // 2, axis=1)[:, window // 2]  # frames head..n-1
+    design, i = tracker.design, 0
+    assert design is not None
+    while i < len(medians):
+        off = np.abs(medians[i:] - design) > spec.redesign_tolerance * design
+        j = int(np.argmax(off)) if off.any() else len(medians) - i
+        periods[head + i : head + i + j] = design
+        if i + j < len(medians):
+            design = float(medians[i + j])
+            changed[head + i + j] = True
+            periods[head + i + j] = design
+        i += j + 1
     return periods, changed
 
 
@@ -445,10 +483,10 @@ def _filter_group(
         if restart:
             y[f0] = x[f0]
             zi = None if zi_unit is None else zi_unit[:, :, None] * x[f0]
-            rest = frames[s + 1 : e]
+            rest = _as_slice(frames[s + 1 : e])
         else:
-            rest = frames[s:e]
-        if len(rest):
+            rest = _as_slice(frames[s:e])
+        if len(x[rest]):
             assert sos is not None and zi is not None
             seq = np.vstack([*inputs, x[rest]]) if inputs else x[rest]
             out, zi = signal.sosfilt(sos, seq, axis=0, zi=zi)
@@ -456,3 +494,10 @@ def _filter_group(
         last_x = x[frames[e - 1]]
         last_y = y[frames[e - 1]]
     return y
+
+
+def _as_slice(idx: NDArray[np.intp]) -> NDArray[np.intp] | slice:
+    """A run of consecutive indices as a slice (no copy when used to index), else as is."""
+    if len(idx) and idx[-1] - idx[0] == len(idx) - 1:
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx

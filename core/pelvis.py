@@ -28,7 +28,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["HeadingRemoval", "PelvisSpec", "TravelDirection", "relative_yaw_deg"]
+__all__ = [
+    "HeadingRemoval",
+    "PelvisSpec",
+    "TravelDirection",
+    "relative_yaw_deg",
+    "relative_yaw_deg_array",
+    "travel_velocity_series",
+]
 
 Float = NDArray[np.float64]
 Vec = tuple[float, float, float]
@@ -78,6 +85,8 @@ class HeadingRemoval:
         self._skew = -_EPS.reshape(9, 3)  # vec([v]x) = skew @ v
 
     def __call__(self, R_pelvis: Float) -> Float:
+        if R_pelvis.ndim == 2:
+            return self._one(R_pelvis)
         w = R_pelvis.reshape((*R_pelvis.shape[:-2], 9)) @ self._linear.T
         v, c = w[..., :3], w[..., 3:]
         denom = c + 1.0
@@ -87,6 +96,18 @@ class HeadingRemoval:
         x9 = c * _EYE9 + v @ self._skew.T + outer / denom
         out: Float = x9.reshape((*x9.shape[:-1], 3, 3))
         return out
+
+
+    def _one(self, R_pelvis: Float) -> Float:
+        """The same formula for one matrix, in scalar arithmetic (the streaming hot path)."""
+        v0, v1, v2, c = (self._linear @ R_pelvis.reshape(9)).tolist()
+        if not c + 1.0 > 1e-9:
+            return np.full((3, 3), np.nan)
+        k = 1.0 / (1.0 + c)
+        a, b, d = v0 * k, v1 * k, v2 * k
+        return np.array([[c + v0 * a, v0 * b - v2, v0 * d + v1],
+                         [v1 * a + v2, c + v1 * b, v1 * d - v0],
+                         [v2 * a - v1, v2 * b + v0, c + v2 * d]])
 
 
 class TravelDirection:
@@ -116,10 +137,10 @@ class TravelDirection:
             return None
         last_t, last_p = self._last_t, self._last_p
         self._last_t, self._last_p = t, root
-        if last_t is None or last_p is None or t - last_t > self.spec.max_gap_s:
+        dt = math.inf if last_t is None else t - last_t
+        if last_p is None or not 0.0 < dt <= self.spec.max_gap_s:
             self._e1 = None
             return None
-        dt = t - last_t
         ux, uy, uz = self.up
         vx, vy, vz = ((root[0] - last_p[0]) / dt, (root[1] - last_p[1]) / dt,
                       (root[2] - last_p[2]) / dt)
@@ -135,6 +156,58 @@ class TravelDirection:
             self._e1, self._e2 = e1, e2
         e1, e2 = self._e1, self._e2
         return (2.0 * e1[0] - e2[0], 2.0 * e1[1] - e2[1], 2.0 * e1[2] - e2[2])
+
+
+def travel_velocity_series(t: Float, root: Float, spec: PelvisSpec, up: Vec) -> Float:
+    """``TravelDirection.update`` over a series ``t [T]``, ``root [T, 3]`` (NaN rows: no root):
+    the smoothed horizontal velocity ``[T, 3]``, NaN where unknown. Vectorised: each EMA of
+    Brown's smoother is the recursion ``y_i = a_i y_(i-1) + b_i``, solved by a scan."""
+    n = len(t)
+    u = np.asarray(up, dtype=np.float64)
+    ok = np.asarray(np.isfinite(root).all(axis=1))
+    dt = np.diff(t, prepend=-np.inf)
+    has_v = ok & np.concatenate(([False], ok[:-1])) & (dt <= spec.max_gap_s)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v = np.diff(root, axis=0, prepend=np.full((1, 3), np.nan)) / dt[:, None]
+    v = v - (v @ u)[:, None] * u
+    start = has_v & ~np.concatenate(([False], has_v[:-1]))
+    with np.errstate(invalid="ignore", over="ignore"):
+        alpha = np.where(start, 1.0, 1.0 - np.exp(-dt / spec.travel_time_constant_s))
+    alpha = np.where(has_v, alpha, 0.0)
+    keep = np.where(has_v & ~start, 1.0 - alpha, 0.0)
+    v = np.where(has_v[:, None], v, 0.0)
+    e1 = _linear_scan(keep, alpha[:, None] * v)
+    e2 = _linear_scan(keep, alpha[:, None] * e1)
+    out: Float = np.where(has_v[:, None], 2.0 * e1 - e2, np.nan) if n else np.zeros((0, 3))
+    return out
+
+
+def _linear_scan(a: Float, b: Float) -> Float:
+    """``y_i = a_i y_(i-1) + b_i`` with ``y_(-1) = 0`` for ``a [T]``, ``b [T, D]``, by doubling:
+    log2(T) passes composing the affine steps ``(a, b)``; no division, so zeros in ``a``
+    (restarts) are fine."""
+    A, B = a.copy(), b.copy()
+    shift = 1
+    while shift < len(A):
+        B[shift:] = A[shift:, None] * B[:-shift] + B[shift:]
+        A[shift:] = A[shift:] * A[:-shift]
+        shift *= 2
+    return B
+
+
+def relative_yaw_deg_array(forward: Float, velocity: Float, up: Vec, min_speed: float) -> Float:
+    """``relative_yaw_deg`` over arrays ``forward [T, 3]``, ``velocity [T, 3]`` (NaN rows: unknown),
+    term for term the same arithmetic."""
+    ux, uy, uz = up
+    fu = forward[:, 0] * ux + forward[:, 1] * uy + forward[:, 2] * uz
+    fx, fy, fz = forward[:, 0] - fu * ux, forward[:, 1] - fu * uy, forward[:, 2] - fu * uz
+    vx, vy, vz = velocity[:, 0], velocity[:, 1], velocity[:, 2]
+    speed = np.sqrt(vx**2 + vy**2 + vz**2)
+    cx, cy, cz = vy * fz - vz * fy, vz * fx - vx * fz, vx * fy - vy * fx
+    yaw: Float = np.degrees(np.arctan2(cx * ux + cy * uy + cz * uz, vx * fx + vy * fy + vz * fz))
+    undefined = ~(speed >= min_speed) | (speed == 0.0) | (fx * fx + fy * fy + fz * fz < 0.01)
+    yaw[undefined] = np.nan
+    return yaw
 
 
 def relative_yaw_deg(forward: Vec, velocity: Vec | None, up: Vec, min_speed: float) -> float:

@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 
 __all__ = [
     "RotationReport",
+    "all_proper_rotations",
     "as_matrices",
     "check_rotation_matrices",
     "check_unit_vector",
@@ -76,30 +77,23 @@ class RotationReport:
     near: NDArray[np.bool_]
     reasons: list[str]
 
-    def frame(self, i: int) -> RotationReport:
-        """The report of ``[i]`` along the first axis."""
-        before = int(self.bad[:i].sum())
-        count = int(self.bad[i].sum())
-        return RotationReport(self.bad[i], self.near[i], self.reasons[before : before + count])
-
 
 def inspect_rotations(R: Float, *, tol: float = ORTHO_REPAIR_TOL) -> RotationReport:
     """Say, per matrix of ``R [..., 3, 3]``, whether it is a rotation and what is wrong if not:
     missing (all NaN), non-finite entries, a reflection or degenerate matrix (det <= 0), or an
     orthonormality error ``max|R^T R - I|`` above ``tol``."""
     lead = R.shape[:-2]
+    if _all_proper_rotations(R):
+        return RotationReport(np.zeros(lead, dtype=bool), np.zeros(lead, dtype=bool), [])
     finite: NDArray[np.bool_]
     if np.isfinite(R).all():
-        err = np.abs((np.swapaxes(R, -1, -2) @ R).reshape((*lead, 9)) - _EYE9).max(axis=-1)
-        det = np.linalg.det(R)
+        err, det = _orthonormality_and_det(R)
         if err.max(initial=0.0) <= tol and det.min(initial=1.0) > 0:
             return RotationReport(np.zeros(lead, dtype=bool), err > ORTHO_EXACT_TOL, [])
         finite = np.ones(lead, dtype=bool)
     else:
         finite = np.asarray(np.isfinite(R).all(axis=(-2, -1)))
-        safe = np.where(finite[..., None, None], R, np.eye(3))
-        err = np.abs((np.swapaxes(safe, -1, -2) @ safe).reshape((*lead, 9)) - _EYE9).max(axis=-1)
-        det = np.linalg.det(safe)
+        err, det = _orthonormality_and_det(np.where(finite[..., None, None], R, np.eye(3)))
     bad = ~finite | (det <= 0) | (err > tol)
     missing = np.asarray(np.isnan(R).all(axis=(-2, -1)))
     reasons: list[str] = []
@@ -113,6 +107,54 @@ def inspect_rotations(R: Float, *, tol: float = ORTHO_REPAIR_TOL) -> RotationRep
         else:
             reasons.append(f"not orthonormal (max|R^T R - I| = {err[idx]:.3g} > {tol:g})")
     return RotationReport(bad, ~bad & (err > ORTHO_EXACT_TOL), reasons)
+
+
+# cofactor matrix entries: cof[k] = r[A[k]] r[B[k]] - r[C[k]] r[D[k]] on flattened matrices
+_COF = np.array([[4, 8, 5, 7], [5, 6, 3, 8], [3, 7, 4, 6],
+                 [2, 7, 1, 8], [0, 8, 2, 6], [1, 6, 0, 7],
+                 [1, 5, 2, 4], [2, 3, 0, 5], [0, 4, 1, 3]]).T
+_COF_FLAT = _COF.reshape(-1)
+_SCREEN_TOL = 1e-5
+
+
+def _all_proper_rotations(R: Float) -> bool:
+    """True when every matrix is a rotation to within ``ORTHO_EXACT_TOL``, in one pass.
+
+    A proper rotation equals its cofactor matrix (``cof R = det(R) R^-T``); a reflection has
+    ``cof R = -R``. To first order ``max|R - cof R| <= d`` implies ``max|R^T R - I| <= 4 d``,
+    so ``d = 1e-5`` passes only matrices the full check would accept unrepaired; anything else
+    (NaN included) goes to the full check.
+    """
+    r = R.reshape(-1, 9)
+    g = r[:, _COF_FLAT].reshape(-1, 4, 9)
+    cof = g[:, 0] * g[:, 1] - g[:, 2] * g[:, 3]
+    return bool(np.abs(r - cof).max(initial=0.0) <= _SCREEN_TOL)
+
+
+def _orthonormality_and_det(R: Float) -> tuple[Float, Float]:
+    """``max|R^T R - I|`` and ``det R`` per matrix. Few matrices: batched linear algebra;
+    many: the same sums entry by entry on contiguous columns, which is several times faster
+    than numpy's stacked 3x3 kernels."""
+    lead = R.shape[:-2]
+    if R.size <= 9 * 256:
+        err = np.abs((np.swapaxes(R, -1, -2) @ R).reshape((*lead, 9)) - _EYE9).max(axis=-1)
+        return err, np.linalg.det(R)
+    r = np.ascontiguousarray(R.reshape(-1, 9).T)  # r[3 * i + j] = R[..., i, j]
+    c = [r[0::3], r[1::3], r[2::3]]  # columns, each [3, M]
+    err = np.zeros(r.shape[1])
+    for i in range(3):
+        for j in range(i, 3):
+            g = np.einsum("km,km->m", c[i], c[j])
+            np.maximum(err, np.abs(g - 1.0) if i == j else np.abs(g), out=err)
+    det = (r[0] * (r[4] * r[8] - r[5] * r[7]) - r[1] * (r[3] * r[8] - r[5] * r[6])
+           + r[2] * (r[3] * r[7] - r[4] * r[6]))
+    return err.reshape(lead), det.reshape(lead)
+
+
+def all_proper_rotations(R: Float) -> bool:
+    """True when every matrix of ``R [..., 3, 3]`` is a rotation to within ``ORTHO_EXACT_TOL``
+    (a one-pass screen; ``inspect_rotations`` says what is wrong otherwise)."""
+    return _all_proper_rotations(R)
 
 
 def check_rotation_matrices(R: ArrayLike, *, name: str = "R", tol: float = ORTHO_REPAIR_TOL) -> Float:
@@ -342,7 +384,7 @@ class AxisDecomposition:
 
     def __call__(self, Q: Float) -> Components:
         """Components of ``Q [..., N, 3, 3]`` (rows must be rotations)."""
-        f = (self._functionals @ Q.reshape((*Q.shape[:-2], 9, 1)))[..., 0]  # [..., N, 8]
+        f = self._functionals_of(Q)  # [..., N, 8]
         tr1 = f[..., 1] + 1.0
         twist = np.arctan2(f[..., 0], tr1) * (2.0 * self.scale)
         cross = f[..., 2:5]
@@ -351,10 +393,19 @@ class AxisDecomposition:
         # swing = cross * angle / |cross|; where |cross| = 0 the swing is 0 whatever the factor
         factor = (angle / np.maximum(s, 1e-300))[..., None]
         out = Components(twist, cross * factor, f[..., 6:8] * factor, angle)
-        near = tr1 < _HALF_TURN_GUARD
-        if near.any():
-            self._redo_half_turns(Q, near, out)
+        if tr1.min(initial=np.inf) < _HALF_TURN_GUARD:
+            self._redo_half_turns(Q, tr1 < _HALF_TURN_GUARD, out)
         return out
+
+    def _functionals_of(self, Q: Float) -> Float:
+        q9 = Q.reshape((*Q.shape[:-2], 9))
+        if q9.ndim == 3 and q9.shape[0] > 64:  # a series: one BLAS product per row
+            out = np.empty((*q9.shape[:-1], 8))
+            for n, F in enumerate(self._functionals):
+                out[:, n] = q9[:, n] @ F.T
+            return out
+        f: Float = (self._functionals @ q9[..., None])[..., 0]
+        return f
 
     def _redo_half_turns(self, Q: Float, near: NDArray[np.bool_], out: Components) -> None:
         rows = np.nonzero(near)

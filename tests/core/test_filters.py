@@ -151,3 +151,18 @@ def test_no_filter_passes_through() -> None:
 def test_bad_filter_settings_are_named(kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         FilterSpec(**kwargs)
+
+
+def test_vectorised_rate_plan_equals_the_tracker() -> None:
+    from core.filters import _rate_plan
+
+    for n in (1, 5, 31, 32, 33, 4000):
+        t = np.cumsum(rng.uniform(0.8 / 30, 1.2 / 30, n))
+        if n > 1000:
+            t[n // 2:] = t[n // 2] + np.cumsum(np.full(n - n // 2, 1 / 12))
+        spec = FilterSpec()
+        tracker = RateTracker(spec.rate_window, spec.redesign_tolerance)
+        steps = [tracker.observe(float(ti)) for ti in t]
+        periods, changed = _rate_plan(spec, t)
+        np.testing.assert_array_equal(periods, [np.nan if p is None else p for p, _ in steps])
+        np.testing.assert_array_equal(changed, [c for _, c in steps])

@@ -109,3 +109,53 @@ def test_heading_removal_matches_its_definition() -> None:
         psi = twist_angle(R @ rest.T, np.broadcast_to(up, (50, 3)))  # heading of R_p R_rest^T
         expected = rest.T @ matrix_from_axis_angle(up, -psi) @ R  # R_rest^T H^T R_p
         np.testing.assert_allclose(X, expected, atol=1e-9)
+
+
+def test_scalar_and_vectorised_heading_removal_agree() -> None:
+    up = np.array(UP)
+    rest = Rotation.random(random_state=1).as_matrix()
+    hr = HeadingRemoval(up, rest.T @ up)
+    R = Rotation.random(200, random_state=2).as_matrix()
+    batch = hr(R)
+    np.testing.assert_allclose(np.array([hr(r) for r in R]), batch, atol=1e-12)
+    b = rest.T @ up
+    flip_axis = np.cross(b, [1.0, 0.0, 0.0])
+    upside_down = rest @ matrix_from_axis_angle(flip_axis / np.linalg.norm(flip_axis), math.pi)
+    assert np.isnan(hr(upside_down)).all() and np.isnan(hr(upside_down[None])).all()
+
+
+def test_travel_series_matches_the_streaming_smoother() -> None:
+    from core.pelvis import TravelDirection, travel_velocity_series
+
+    r = np.random.default_rng(3)
+    n = 3000
+    t = np.cumsum(r.uniform(0.02, 0.05, n))
+    t[1000:] += 1.0  # a long gap restarts the smoother
+    root = np.cumsum(r.normal(scale=0.05, size=(n, 3)), axis=0)
+    root[500:520] = np.nan
+    root[700, 1] = np.nan
+    spec = PelvisSpec()
+    travel = TravelDirection(spec, UP)
+    ref = np.full((n, 3), np.nan)
+    for i in range(n):
+        v = travel.update(float(t[i]), tuple(root[i]) if np.isfinite(root[i]).all() else None)
+        if v is not None:
+            ref[i] = v
+    got = travel_velocity_series(t, root, spec, UP)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(ref))
+    np.testing.assert_allclose(got, ref, atol=1e-12, equal_nan=True)
+    assert travel.update(float(t[-1]), tuple(root[-1])) is None  # time not advancing: restart
+
+
+def test_scalar_and_vectorised_yaw_agree() -> None:
+    from core.pelvis import relative_yaw_deg_array
+
+    r = np.random.default_rng(4)
+    f = r.normal(size=(500, 3))
+    v = r.normal(size=(500, 3)) * r.uniform(0, 2, (500, 1))
+    v[::7] = np.nan
+    f[::11] = [0.0, 1.0, 0.0]
+    got = relative_yaw_deg_array(f, v, UP, 0.3)
+    ref = [relative_yaw_deg(tuple(fi), None if np.isnan(vi).any() else tuple(vi), UP, 0.3)
+           for fi, vi in zip(f, v, strict=True)]
+    np.testing.assert_allclose(got, ref, atol=1e-12, equal_nan=True)

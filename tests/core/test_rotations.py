@@ -246,3 +246,20 @@ def test_axis_decomposition_matches_swing_twist() -> None:
     np.testing.assert_allclose(c.angle, np.linalg.norm(swing, axis=-1), atol=1e-9)
     deg = AxisDecomposition(e1, e2, e3, post, degrees=True)(Q[2:])
     np.testing.assert_allclose(deg.twist, np.degrees(twist[2:]), atol=1e-7)
+
+
+def test_screen_and_large_path_agree_with_the_full_check() -> None:
+    from core.rotations import _orthonormality_and_det, all_proper_rotations
+
+    R = random_rotations(3000, seed=21)
+    assert all_proper_rotations(R)
+    assert all_proper_rotations(R.astype(np.float32).astype(np.float64))
+    for bad in (-R[:1], R[:1] * 1.01, np.full((1, 3, 3), np.nan), R[:1] + 1e-4):
+        assert not all_proper_rotations(np.concatenate([R[:5], bad]))
+    noisy = R + rng.normal(scale=1e-3, size=R.shape)
+    noisy[::3] *= -1
+    err_big, det_big = _orthonormality_and_det(noisy)  # the entry-by-entry path
+    err_ref = np.abs(np.swapaxes(noisy, -1, -2) @ noisy - np.eye(3)).max(axis=(-2, -1))
+    np.testing.assert_allclose(err_big, err_ref, atol=1e-12)
+    np.testing.assert_allclose(det_big, np.linalg.det(noisy), atol=1e-12)
+    assert inspect_rotations(noisy).bad.sum() == np.sum((np.linalg.det(noisy) <= 0) | (err_ref > 1e-2))
