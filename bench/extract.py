@@ -1,7 +1,7 @@
 """Extraction speed: streaming ``update`` latency and batch throughput, full SOMA table.
 
-Run: ``.venv/bin/python bench/extract.py`` (pin to one core with ``taskset -c 0`` for the
-figure the README quotes). The input is a synthetic squat set built through the table's
+Run: ``.venv/bin/python bench/extract.py``; it pins itself to one CPU core (Linux) so the
+figures are one-core figures. The input is a synthetic squat set built through the table's
 inverse (``core.synthetic``), with root positions so the pelvis-rotation path runs too.
 Prints the median and 99th percentile of one ``update`` (input checks, decomposition,
 unwrapping, combination, 6 Hz Butterworth, pelvis) and frames per second of ``extract_batch``.
@@ -10,6 +10,7 @@ unwrapping, combination, 6 Hz Butterworth, pelvis) and frames per second of ``ex
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -59,8 +60,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=20000, help="streaming frames")
     parser.add_argument("--batch-frames", type=int, default=100000)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5, help="batch runs; the best is reported")
+    parser.add_argument("--no-pin", action="store_true", help="do not pin to one CPU core")
     args = parser.parse_args()
+    if not args.no_pin and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     times = bench_stream(args.frames) * 1e6
     print(f"streaming update, full SOMA table (36 channels, 25 clinical): "
           f"median {np.median(times):.1f} us, p99 {np.percentile(times, 99):.1f} us "

@@ -83,7 +83,7 @@ def inspect_rotations(R: Float, *, tol: float = ORTHO_REPAIR_TOL) -> RotationRep
     missing (all NaN), non-finite entries, a reflection or degenerate matrix (det <= 0), or an
     orthonormality error ``max|R^T R - I|`` above ``tol``."""
     lead = R.shape[:-2]
-    if _all_proper_rotations(R):
+    if R.size <= 9 * 256 and _all_proper_rotations(R):
         return RotationReport(np.zeros(lead, dtype=bool), np.zeros(lead, dtype=bool), [])
     finite: NDArray[np.bool_]
     if np.isfinite(R).all():
