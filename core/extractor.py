@@ -51,7 +51,6 @@ __all__ = ["AngleExtractor", "AngleFrame", "AngleSeries", "extract_batch", "join
 
 Float = NDArray[np.float64]
 Bool = NDArray[np.bool_]
-_DEG = 180.0 / math.pi
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,9 +73,6 @@ class AngleSeries:
     reasons: list[str | None]
     channels: tuple[Channel, ...]
     filter: FilterInfo
-
-    def frame(self, i: int) -> AngleFrame:
-        return AngleFrame(float(self.t[i]), self.angles[i], bool(self.valid[i]), self.reasons[i])
 
 
 @dataclass(frozen=True, slots=True)
@@ -440,7 +436,11 @@ def _read_root(root: ArrayLike | None) -> tuple[tuple[float, float, float] | Non
 def _defect_reason(plan: _Plan, report: RotationReport) -> str:
     """``"segment LeftFoot: missing (all values NaN)"`` etc., for one frame's report."""
     names = [plan.needed_names[i] for i in np.flatnonzero(report.bad)]
-    return "segment " + "; ".join(f"{n}: {w}" for n, w in zip(names, report.reasons, strict=True))
+    if len(names) == len(plan.needed_names) and all(w.startswith("missing") for w in report.reasons):
+        return "no pose: every segment is missing (all values NaN)"
+    parts = [f"{n}: {w}" for n, w in zip(names, report.reasons, strict=True)]
+    more = f"; and {len(parts) - 4} more" if len(parts) > 4 else ""
+    return "segment " + "; ".join(parts[:4]) + more
 
 
 # -- batch -----------------------------------------------------------------------------------

@@ -211,22 +211,24 @@ def quaternion_from_matrix(R: ArrayLike) -> Float:
     return out
 
 
+def _as_vectors(x: ArrayLike, size: int, name: str) -> tuple[Float, tuple[int, ...]]:
+    """``x`` flattened to ``[M, size]`` and its leading shape; ``ValueError`` naming ``name``."""
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.ndim < 1 or arr.shape[-1] != size:
+        raise ValueError(f"{name}: expected shape [..., {size}], got {list(arr.shape)}")
+    return _flat(arr, (size,))
+
+
 def matrix_from_quaternion(q: ArrayLike) -> Float:
     """Rotation matrices ``[..., 3, 3]`` from quaternions ``[..., 4]`` (x, y, z, w; normalised here)."""
-    arr = np.asarray(q, dtype=np.float64)
-    if arr.ndim < 1 or arr.shape[-1] != 4:
-        raise ValueError(f"q: expected shape [..., 4], got {list(arr.shape)}")
-    flat, lead = _flat(arr, (4,))
+    flat, lead = _as_vectors(q, 4, "q")
     out: Float = Rotation.from_quat(flat).as_matrix().reshape((*lead, 3, 3))
     return out
 
 
 def matrix_from_rotvec(rotvec: ArrayLike) -> Float:
     """Rotation matrices ``[..., 3, 3]`` from rotation vectors ``[..., 3]`` (radians)."""
-    arr = np.asarray(rotvec, dtype=np.float64)
-    if arr.ndim < 1 or arr.shape[-1] != 3:
-        raise ValueError(f"rotvec: expected shape [..., 3], got {list(arr.shape)}")
-    flat, lead = _flat(arr, (3,))
+    flat, lead = _as_vectors(rotvec, 3, "rotvec")
     out: Float = Rotation.from_rotvec(flat).as_matrix().reshape((*lead, 3, 3))
     return out
 

@@ -338,8 +338,8 @@ def _parse_joint(f: Field, skeleton: Skeleton) -> JointSpec:
                 raise f.fail(f"segment {seg!r} is not in the {skeleton.body_model} skeleton "
                              f"(known: {sorted(known)})", where)
     is_root = any(p is None for p in parent.values())
-    if is_root and not all(p is None for p in parent.values()):
-        raise f.fail("parent must be null on every side or on none", "parent")
+    if is_root and sides != (None,):
+        raise f.fail("the root joint (parent null) is central: it has no sides", "sides")
     channels = tuple(
         _parse_channel(c, sides, is_root) for c in f.items("channels", min_len=1)
     )

@@ -101,39 +101,28 @@ def test_mirror_symmetry_with_per_side_signs() -> None:
         assert abs(got[index(chans, "hip_adduction_r")]) > 0 or abs(rv[2]) < 1e-6
 
 
-def test_twist_through_half_turn_is_unwrapped() -> None:
-    table = handmade.table()
-    ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF)
-    k = index(ex.channels, "knee_angle_r")
-    angles = np.linspace(0, 400, 401)  # more than a full turn about the knee axis
-    out = []
-    for i, a in enumerate(angles):
-        R = np.broadcast_to(np.eye(3), (len(handmade.SEGMENTS), 3, 3)).copy()
-        R[handmade.SEGMENTS.index("shank_r")] = matrix_from_axis_angle(np.array([1.0, 0, 0]), math.radians(a))
-        out.append(ex.update(R, t=i / 100).angles[k])
-    np.testing.assert_allclose(out, angles, atol=1e-9)
-
-
-def test_swing_through_half_turn_is_unwrapped() -> None:
-    table = handmade.table()
-    ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF)
-    k = index(ex.channels, "arm_flex_r")
-    angles = np.linspace(0, 300, 301)  # the arm swings about x past 180 degrees
-    out = []
-    for i, a in enumerate(angles):
-        R = np.broadcast_to(np.eye(3), (len(handmade.SEGMENTS), 3, 3)).copy()
-        R[handmade.SEGMENTS.index("arm_r")] = matrix_from_axis_angle(np.array([1.0, 0, 0]), math.radians(a))
-        out.append(ex.update(R, t=i / 100).angles[k])
-    np.testing.assert_allclose(out, angles, atol=1e-9)
-    series = extract_batch(table, np.array([_arm(a) for a in angles]), np.arange(301) / 100,
-                           segments=handmade.SEGMENTS, filter=OFF)
-    np.testing.assert_allclose(series.angles[:, k], angles, atol=1e-9)
-
-
-def _arm(a: float) -> np.ndarray:
+def one_segment(segment: str, angle_deg: float, axis: tuple[float, float, float] = (1.0, 0, 0)) -> np.ndarray:
+    """Hand-made skeleton at rest but for one segment turned about ``axis`` (world = parent)."""
     R = np.broadcast_to(np.eye(3), (len(handmade.SEGMENTS), 3, 3)).copy()
-    R[handmade.SEGMENTS.index("arm_r")] = matrix_from_axis_angle(np.array([1.0, 0, 0]), math.radians(a))
+    R[handmade.SEGMENTS.index(segment)] = matrix_from_axis_angle(np.array(axis), math.radians(angle_deg))
     return R
+
+
+@pytest.mark.parametrize(("segment", "channel", "top"), [
+    ("shank_r", "knee_angle_r", 400.0),  # knee flexion is the twist: more than a full turn
+    ("arm_r", "arm_flex_r", 300.0),  # shoulder flexion is a swing: past 180 degrees
+])
+def test_components_are_unwrapped_through_half_turns(segment: str, channel: str, top: float) -> None:
+    table = handmade.table()
+    ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF)
+    k = index(ex.channels, channel)
+    angles = np.linspace(0, top, int(top) + 1)
+    R = np.array([one_segment(segment, a) for a in angles])
+    t = np.arange(len(angles)) / 100
+    out = [ex.update(r, ti).angles[k] for r, ti in zip(R, t, strict=True)]
+    np.testing.assert_allclose(out, angles, atol=1e-9)
+    series = extract_batch(table, R, t, segments=handmade.SEGMENTS, filter=OFF)
+    np.testing.assert_allclose(series.angles[:, k], angles, atol=1e-9)
 
 
 def noisy_recording(n: int = 600, seed: int = 1) -> dict:
@@ -192,6 +181,7 @@ def test_bad_frames_are_rejected_with_reasons_and_the_stream_goes_on() -> None:
     assert frames[53].reason.startswith(f"segment {seg[7]}: not orthonormal")
     assert frames[120].reason.startswith("t: ") and "is not after the previous frame" in frames[120].reason
     assert frames[121].reason == "t: expected a finite time, got nan"
+    assert frames[300].reason == "no pose: every segment is missing (all values NaN)"
     for i in (50, 51, 52, 53, 120, 121, 300):
         assert not frames[i].valid and np.isnan(frames[i].angles).all()
     for i in (49, 55, 122, 305):

@@ -72,6 +72,10 @@ BAD_TABLES = [
     (lambda d: set_(joint(d, "hip"), "sides", ["r"]), r"\(hip\)\.sides: expected \[\"r\", \"l\"\] or null"),
     (lambda d: set_(joint(d, "hip")["channels"][0], "weights", [0, 0, 0]),
      r"\(hip_flexion\)\.weights: expected at least one non-zero weight"),
+    (lambda d: set_(joint(d, "hip"), "parent", None),
+     r"\(hip\)\.sides: the root joint \(parent null\) is central: it has no sides"),
+    (lambda d: set_(joint(d, "trunk"), "parent", None),
+     r"at most one root joint \(parent null\) is allowed, got \['pelvis', 'trunk'\]"),
     (lambda d: set_(joint(d, "pelvis")["channels"][0], "role", "diagnostic"),
      r"\(pelvis_tilt\)\.role: expected one of \['clinical', 'informational'\]"),
 ]
