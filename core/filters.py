@@ -330,7 +330,7 @@ class OneEuroFilter(_Channels):
         y = np.full(self.n, np.nan)
         if step.any():
             dts = np.where(step, dt, 1.0)
-            dx = (np.where(step, x, 0.0) - self.last_x) / dts
+            dx = (np.where(step, x, 0.0) - self.last_y) / dts  # against the last output, as Casiez
             edx = self.dx + self._alpha(self.spec.d_cutoff_hz, dts) * (dx - self.dx)
             cutoff = self.spec.min_cutoff_hz + self.spec.beta * np.abs(edx)
             ys = self.last_y + self._alpha(cutoff, dts) * (np.where(step, x, 0.0) - self.last_y)

@@ -166,3 +166,21 @@ def test_vectorised_rate_plan_equals_the_tracker() -> None:
         periods, changed = _rate_plan(spec, t)
         np.testing.assert_array_equal(periods, [np.nan if p is None else p for p, _ in steps])
         np.testing.assert_array_equal(changed, [c for _, c in steps])
+
+
+def test_one_euro_matches_the_reference_recursion() -> None:
+    """Casiez et al.'s algorithm written out for one channel, against the streaming filter."""
+    spec = FilterSpec(kind="one_euro", min_cutoff_hz=1.5, beta=0.05, d_cutoff_hz=1.0)
+    t = np.cumsum(rng.uniform(0.02, 0.04, 400))
+    x = np.cumsum(rng.normal(size=400)) * 3
+
+    def alpha(cutoff: float, dt: float) -> float:
+        return 1.0 / (1.0 + 1.0 / (2 * np.pi * cutoff * dt))
+
+    ref, x_hat, dx_hat = [x[0]], x[0], 0.0
+    for i in range(1, 400):
+        dt = t[i] - t[i - 1]
+        dx_hat = dx_hat + alpha(spec.d_cutoff_hz, dt) * ((x[i] - x_hat) / dt - dx_hat)
+        x_hat = x_hat + alpha(spec.min_cutoff_hz + spec.beta * abs(dx_hat), dt) * (x[i] - x_hat)
+        ref.append(x_hat)
+    np.testing.assert_allclose(run(spec, t, x[:, None])[:, 0], ref, atol=1e-9)
