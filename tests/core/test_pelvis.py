@@ -41,8 +41,8 @@ def test_straight_walk_recovers_the_pelvis_yaw() -> None:
     got = pelvis_rotation(R, t, root)
     assert np.isnan(got[0])  # no velocity from a single position
     np.testing.assert_allclose(got[1:], yaw[1:], atol=1.0)
-    filtered = pelvis_rotation(*walk(t, np.full_like(t, 12.0), speed=1.2)[:1], t,
-                               walk(t, yaw, speed=1.2)[1], spec=FilterSpec())
+    R_const, root_const = walk(t, np.full_like(t, 12.0), speed=1.2)
+    filtered = pelvis_rotation(R_const, t, root_const, spec=FilterSpec())  # through the 6 Hz filter
     np.testing.assert_allclose(filtered[1:], 12.0, atol=1.0)
 
 
@@ -53,8 +53,7 @@ def test_circular_walk_recovers_the_yaw_after_two_seconds() -> None:
     got = pelvis_rotation(R, t, root, spec=FilterSpec())
     late = t >= 2.0
     np.testing.assert_allclose(got[late], yaw[late], atol=2.0)
-    # without the smoother's trend term a plain low-pass of the velocity would lag: check the
-    # turn is really being followed (heading changes by 275 degrees over the walk)
+    # the input really turns (by about 275 degrees), so the check above is not a straight line
     assert np.ptp(walking_path(t, up=UP, radius=5.0, speed=1.2)[1]) > 200
 
 

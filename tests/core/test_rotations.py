@@ -109,7 +109,6 @@ def test_near_rotations_are_repaired_and_exact_ones_untouched() -> None:
     eye = np.broadcast_to(np.eye(3), R.shape)
     np.testing.assert_allclose(np.swapaxes(fixed, -1, -2) @ fixed, eye, atol=1e-12)
     np.testing.assert_allclose(fixed, R, atol=5e-3)
-    assert check_rotation_matrices(R) is not None
     np.testing.assert_array_equal(check_rotation_matrices(R), R)
 
 
