@@ -26,6 +26,7 @@ from service.auth import Access, KeyVerifier, Role, TicketBook, access_from, all
 from service.broadcast import CLOSE_TRY_AGAIN, Broadcaster
 from service.ingest import add_ingest_routes
 from service.live import LiveStream, StreamExtractor
+from service.pages import add_page_routes
 from service.protocol import Format
 from service.sessions import (
     ActiveRecording,
@@ -107,6 +108,7 @@ def create_app(*, settings: Settings, store: Store, source: WorkerConfig,
     _error_handlers(app)
     _routes(app, runtime)
     add_session_routes(app, runtime, store)
+    add_page_routes(app)
 
     async def authorize(websocket: WebSocket, ticket: str | None, action: str) -> Access | None:
         return await _ws_access(runtime, websocket, ticket, action)

@@ -12,9 +12,17 @@ import uvicorn
 from fastapi import FastAPI
 
 
+def free_port() -> int:
+    """A TCP port free on loopback now (for an app whose settings must name its own port)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
 @contextmanager
-def running(app: FastAPI, *, timeout: float = 60.0, send_buffer: int | None = None) -> Iterator[str]:
-    """Serve ``app`` on 127.0.0.1:<free port>; yields ``host:port``; shuts down on exit.
+def running(app: FastAPI, *, timeout: float = 60.0, send_buffer: int | None = None,
+            port: int = 0) -> Iterator[str]:
+    """Serve ``app`` on 127.0.0.1:``port`` (0: a free one); yields ``host:port``; shuts down on exit.
 
     ``send_buffer`` sets SO_SNDBUF on the listening socket (accepted sockets inherit it), so a
     client that stops reading blocks the server's sends after kilobytes, not megabytes.
@@ -23,7 +31,7 @@ def running(app: FastAPI, *, timeout: float = 60.0, send_buffer: int | None = No
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     if send_buffer is not None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer)
-    sock.bind(("127.0.0.1", 0))
+    sock.bind(("127.0.0.1", port))
     host, port = sock.getsockname()
     config = uvicorn.Config(app, log_level="warning", lifespan="on", ws_per_message_deflate=False,
                             ws_ping_interval=10.0, ws_ping_timeout=10.0)

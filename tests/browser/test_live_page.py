@@ -1,0 +1,175 @@
+"""The live feedback page in real headless Chromium, against the real app on loopback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from core.recording import Recording, save_recording
+from core.synthetic import pose_from_angles, squat_angles
+from core.tables import load_table
+from tests.browser.conftest import ROOT, SocketLog, artifact, guarded_page, replay
+from tests.service.serving import free_port
+
+SQUAT = ROOT / "examples" / "squat_soma.npz"
+ANSWERED = "window.live.diag.sentMessages >= 20 && window.live.latest && window.live.latest.valid"
+
+
+def values_of(page: Any) -> list[str]:
+    return page.eval_on_selector_all("[data-testid^=value-] .num", "els => els.map(e => e.textContent)")
+
+
+def test_the_live_page_shows_changing_numbers_and_a_growing_chart(browser: Any, serve: Any) -> None:
+    with serve(replay(SQUAT, speed=1.0), no_auth=True) as server, guarded_page(browser, "live") as (page, _):
+        page.goto(f"{server.base}/live?exercise=squat")
+        page.wait_for_function("window.live && window.live.diag.loadToFirstAngleMs !== null", timeout=15000)
+        first = values_of(page)
+        points_before = page.evaluate("document.querySelector('#chart canvas') !== null")
+        page.wait_for_timeout(1500)
+        second = values_of(page)
+        assert points_before
+        assert any(v not in ("—", "") for v in second), second
+        assert first != second, "the numbers did not change"
+        n1 = page.evaluate("window.live.diag.framesRendered")
+        page.wait_for_timeout(1000)
+        assert page.evaluate("window.live.diag.framesRendered") > n1
+        assert page.is_hidden("[data-testid=warning]")  # soma_gemx is published: no warning
+        page.screenshot(path=str(artifact("live.png")))
+        print(page.evaluate("JSON.stringify(window.live.diag)"))
+
+
+def _decoded(payloads: list[bytes | str]) -> list[dict[str, Any]]:
+    return [msgpack.unpackb(p) for p in payloads if isinstance(p, bytes)]
+
+
+def test_in_browser_mediapipe_sends_landmarks_only_and_gets_angles_back(camera_browser: Any,
+                                                                        serve: Any) -> None:
+    with serve(replay(SQUAT), no_auth=True) as server, \
+            guarded_page(camera_browser, "live-webcam", permissions=["camera"]) as (page, _):
+        log = SocketLog()
+        log.attach(page)
+        page.goto(f"{server.base}/live?source=webcam&exercise=squat")
+        page.wait_for_function(ANSWERED, timeout=60000)
+        page.wait_for_timeout(1000)
+        diag = page.evaluate("window.live.diag")
+        ingest = [s for sid, s in server.runtime.streams.items() if sid != "live"]
+        page.screenshot(path=str(artifact("live-webcam.png")))
+    assert ingest and ingest[0].frames_in >= 20, "landmark frames did not reach the server"
+    assert [u for u in log.urls if "/ws/ingest" in u] and not [u for u in log.urls if "/ws/camera" in u]
+    frames = _decoded(log.sent)
+    assert len(frames) >= 20
+    for f in frames:  # only landmarks leave the page: no image bytes of any kind
+        assert set(f) <= {"t", "world", "visibility", "image"}, sorted(f)
+        assert f["world"] is None or len(f["world"]) == 33 * 3 * 4
+        assert f.get("image") is None or len(f["image"]) == 33 * 3 * 4
+    assert max(len(p) for p in log.sent) < 4096
+    back = [m for m in _decoded(log.received) if m.get("type") == "frame"]
+    assert sum(m["valid"] for m in back) >= 10, "no valid angle frames came back"
+    assert diag["imageBytesSent"] == 0 and diag["poseFps"] > 1
+    print(diag)
+
+
+def test_the_jpeg_fallback_sends_frames_and_gets_angles_back(camera_browser: Any, serve: Any) -> None:
+    with serve(replay(SQUAT), no_auth=True) as server, \
+            guarded_page(camera_browser, "live-jpeg", permissions=["camera"]) as (page, _):
+        log = SocketLog()
+        log.attach(page)
+        page.goto(f"{server.base}/live?source=jpeg&exercise=squat")
+        page.wait_for_function(ANSWERED, timeout=60000)
+        diag = page.evaluate("window.live.diag")
+        cameras = [s for sid, s in server.runtime.streams.items() if sid != "live"]
+    assert cameras and cameras[0].frames_in >= 5
+    assert [u for u in log.urls if "/ws/camera" in u]
+    jpegs = [f["jpeg"] for f in _decoded(log.sent) if "jpeg" in f]
+    assert len(jpegs) >= 20 and all(j[:2] == b"\xff\xd8" for j in jpegs)
+    back = [m for m in _decoded(log.received) if m.get("type") == "frame"]
+    assert sum(m["valid"] for m in back) >= 5
+    print(diag)
+
+
+def squats_recording(path: Path, *, reps: int, lead_s: float = 6.0, squats_s: float = 15.0) -> Path:
+    """A synthetic SOMA recording: ``lead_s`` standing, ``reps`` squats, 2 s standing."""
+    table = load_table("soma_gemx")
+    segments = tuple(table.skeleton.roles.values())
+    t = np.arange(int((lead_s + squats_s + 2.0) * 30)) / 30.0
+    R = pose_from_angles(table, squat_angles(np.clip(t - lead_s, 0.0, None), reps=reps, duration_s=squats_s),
+                         segments=segments)
+    rest = np.broadcast_to(np.eye(3), (len(segments), 3, 3)).copy()
+    root = np.tile([0.0, -0.9, 3.0], (len(t), 1))
+    save_recording(path, Recording(R=R, t=t, segments=segments, root=root, rest=rest, body_model="SOMA",
+                                   source=f"synthetic: {reps} squats (tests/browser)"), float32=True)
+    return path
+
+
+def test_the_repetition_counter_reaches_the_number_of_squats(browser: Any, serve: Any,
+                                                             tmp_path: Path) -> None:
+    rec = squats_recording(tmp_path / "squats5.npz", reps=5)
+    with serve(replay(rec, speed=2.0, loop=False), no_auth=True) as server, \
+            guarded_page(browser, "live-reps") as (page, _):
+        page.goto(f"{server.base}/live?exercise=squat")
+        page.wait_for_function("window.live.latest !== null", timeout=15000)
+        assert page.evaluate("window.live.latest.t") < 5.0, "the page joined after the squats began"
+        page.wait_for_function("window.live.streamState === 'stalled'", timeout=30000)  # the replay ended
+        reps = page.inner_text("[data-testid=reps]")
+        rom = page.inner_text("[data-testid=rep-rom]")
+        banner = page.inner_text("[data-testid=banner]")
+        page.screenshot(path=str(artifact("live-reps.png")))
+    assert reps == "5"
+    assert "right 9" in rom and "left 9" in rom, rom  # knee 5 -> 95 degrees: about 90 of ROM
+    assert "stalled" in banner.lower()
+
+
+def test_the_page_reconnects_after_a_server_restart_and_resyncs(browser: Any, tmp_path: Path) -> None:
+    port = free_port()
+    data = tmp_path / "data"
+    inst = f"brestart{os.getpid()}"
+
+    def start() -> subprocess.Popen[bytes]:
+        with open(tmp_path / "server.log", "ab") as log:
+            return subprocess.Popen(
+                [sys.executable, "-m", "service", "--source", f"replay:{SQUAT}", "--table", "soma_gemx",
+                 "--no-auth", "--port", str(port), "--data-dir", str(data), "--instance", inst,
+                 "--log-level", "warning"], cwd=ROOT, stdout=log, stderr=log)
+
+    server = start()
+    try:
+        with guarded_page(browser, "live-restart") as (page, _):
+            _wait_http(port)
+            page.goto(f"http://127.0.0.1:{port}/live", timeout=30000)
+            page.wait_for_function("window.live.streamState === 'live'", timeout=20000)
+            hellos = page.evaluate("window.live.hellos")
+            server.send_signal(signal.SIGTERM)
+            server.wait(20)
+            page.wait_for_function("['reconnecting', 'stalled'].includes(window.live.streamState)",
+                                   timeout=10000)
+            assert page.is_visible("[data-testid=banner]")
+            assert page.inner_text("[data-testid=value-knee_angle_r] .num") == "—"  # no stale numbers
+            server = start()
+            page.wait_for_function(f"window.live.streamState === 'live' && window.live.hellos > {hellos} "
+                                   "&& window.live.reconnects >= 1", timeout=30000)
+            page.wait_for_function("document.querySelector('[data-testid=value-knee_angle_r] .num')"
+                                   ".textContent !== '—'", timeout=10000)
+            assert page.is_hidden("[data-testid=banner]")
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(20)
+
+
+def _wait_http(port: int, timeout: float = 30.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=1):
+                return True
+        except OSError:
+            time.sleep(0.2)
+    raise AssertionError(f"the server did not listen on port {port}")
