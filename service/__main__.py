@@ -140,6 +140,8 @@ def _serve(args: argparse.Namespace) -> None:
     config = WorkerConfig(source=source, estimator=settings.estimator, table=settings.table,
                           loop=not live)
     print(f"jointangles: {config.describe()}; http://{settings.host}:{settings.port}/", flush=True)
+    if settings.preview:
+        print("preview on: clinician/admin pages may watch the camera (GET /api/preview.mjpg)", flush=True)
     store = SqliteStore(settings.data_dir)
     try:
         _first_key(store, settings)

@@ -14,7 +14,7 @@ import contextlib
 import gc
 import logging
 from collections.abc import AsyncIterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Annotated, Any
 
 import numpy as np
@@ -27,6 +27,7 @@ from service.broadcast import CLOSE_TRY_AGAIN, Broadcaster
 from service.ingest import add_ingest_routes
 from service.live import LiveStream, StreamExtractor
 from service.pages import add_page_routes
+from service.preview_http import add_preview_routes
 from service.protocol import Format
 from service.sessions import (
     ActiveRecording,
@@ -92,6 +93,7 @@ class StoreKeys:
 def create_app(*, settings: Settings, store: Store, source: WorkerConfig,
                keys: KeyVerifier | None = None) -> FastAPI:
     """The service (see module docstring)."""
+    source = replace(source, preview=settings.preview)  # the setting decides, nothing else
     runtime = Runtime(settings=settings, source=source, store=store, keys=keys or StoreKeys(store))
 
     @contextlib.asynccontextmanager
@@ -107,6 +109,7 @@ def create_app(*, settings: Settings, store: Store, source: WorkerConfig,
     app.state.runtime = runtime
     _error_handlers(app)
     _routes(app, runtime)
+    add_preview_routes(app, runtime)
     add_session_routes(app, runtime, store)
     add_page_routes(app)
 
@@ -133,7 +136,7 @@ async def _start(rt: Runtime) -> None:
     reader = sup.reader()
     live_clock = rt.source.source not in ("demo",) and not rt.source.source.startswith("replay:") \
         and not _is_file(rt.source.source)
-    stream = LiveStream(LIVE_STREAM, reader, monotonic_clock=live_clock,
+    stream = LiveStream(LIVE_STREAM, reader, monotonic_clock=live_clock, keypoints=rt.settings.preview,
                         extractor=StreamExtractor(filter=rt.settings.filter_spec(), table=rt.settings.table))
     rt.streams[LIVE_STREAM] = stream
     rt.tasks.append(asyncio.create_task(stream.pump(), name="pump live"))

@@ -81,18 +81,22 @@ class LiveStream:
 
     ``monotonic_clock``: the stream's capture times are this machine's ``time.monotonic()`` (a
     camera, a pushed browser frame), so the capture-to-send age can be measured; False for
-    media or replay times.
+    media or replay times. ``keypoints``: pass the estimator's image keypoints on to the
+    clients (the opt-in preview: ``keypoints`` in the hello, ``kp`` in each frame) when the
+    stream's info names any.
     """
 
     def __init__(self, stream_id: str, reader: RingReader | None, *, extractor: StreamExtractor | None = None,
                  broadcaster: Broadcaster | None = None, poll_s: float = 0.004,
-                 monotonic_clock: bool = False) -> None:
+                 monotonic_clock: bool = False, keypoints: bool = False) -> None:
         self.id = stream_id
         self.reader = reader
         self.extractor = extractor or StreamExtractor()
         self.broadcaster = broadcaster or Broadcaster()
         self.poll_s = poll_s
         self.monotonic_clock = monotonic_clock
+        self.keypoints = keypoints
+        self._kp_count: int | None = None  # keypoints per frame, while they are sent
         self.listeners: list[FrameListener] = []
         self.hello: str | None = None
         self.seq = 0
@@ -133,8 +137,12 @@ class LiveStream:
             self.reps.update(frame.t, float(flexion_signal(filtered.angles, self._rep_channels)))
         now = time.monotonic()
         age = (now - frame.t) * 1e3 if self.monotonic_clock else None
+        kp = frame.keypoints
+        if kp is not None and kp.shape != (self._kp_count, 3):
+            kp = None  # not the layout the hello announced
         encoded = encode_frame(filtered, seq=self.seq, sent_ms=time.time_ns() // 1_000_000, age_ms=age,
-                               reps=self.reps.count, json_too=self.broadcaster.wants_json)
+                               reps=self.reps.count, json_too=self.broadcaster.wants_json,
+                               with_keypoints=self._kp_count is not None, keypoints=kp)
         self.broadcaster.publish(encoded)
         live = LiveFrame(seq=self.seq, rotation=frame, raw=raw, filtered=filtered)
         for listener in list(self.listeners):
@@ -149,9 +157,10 @@ class LiveStream:
         assert ex.table is not None and ex.filtered is not None
         self._rep_channels = flexion_channels([c.name for c in ex.filtered.channels])
         self.reps.reset()
+        self._kp_count = len(info.keypoint_names) if self.keypoints and info.keypoint_names else None
         self.hello = hello_message(stream_id=self.id, info=info, table=ex.table,
                                    channels=ex.filtered.channels, filter=ex.filtered.filter_info(),
-                                   nominal_rate_hz=self.nominal_rate_hz)
+                                   nominal_rate_hz=self.nominal_rate_hz, keypoints=self.keypoints)
         self.broadcaster.announce(self.hello)
 
     async def pump(self) -> None:

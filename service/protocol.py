@@ -16,6 +16,11 @@ Messages (version ``PROTOCOL_VERSION``):
   ``reps`` (running repetition count of the stream), ``angles``. Binary msgpack by default:
   ``angles`` is a ``bin`` of little-endian float32 in hello order, NaN where undefined. JSON
   on request: ``angles`` is a list with null for NaN. Times are never float32.
+- Preview (opt-in, ``--preview``; docs/protocol.md "Preview"): the service's own stream adds
+  ``keypoints`` (names, image size) to its ``hello`` and ``kp`` to each frame: the estimator's
+  image keypoints, K * 3 little-endian float32 (x px, y px, confidence; NaN = unknown) as a
+  ``bin``, a flat list with null in JSON, nil/null when the frame has none. Without the
+  preview, neither key is present and the messages are exactly as above.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ import numpy as np
 from core.extractor import AngleFrame
 from core.filters import FilterInfo
 from core.tables import Channel, Table
-from service.frames import StreamInfo
+from service.frames import Float, StreamInfo
 
 __all__ = ["PROTOCOL_VERSION", "EncodedFrame", "Format", "encode_frame", "hello_message"]
 
@@ -46,8 +51,10 @@ def _channel(ch: Channel, table_clinical: bool) -> dict[str, Any]:
 
 
 def hello_message(*, stream_id: str, info: StreamInfo, table: Table, channels: Sequence[Channel],
-                  filter: FilterInfo | None, nominal_rate_hz: float | None) -> str:
-    """The JSON ``hello`` for a stream (see module docstring)."""
+                  filter: FilterInfo | None, nominal_rate_hz: float | None,
+                  keypoints: bool = False) -> str:
+    """The JSON ``hello`` for a stream (see module docstring); ``keypoints``: announce the
+    stream's image keypoints (the preview), when its info names any."""
     clinical = table.is_clinical
     doc: dict[str, Any] = {
         "type": "hello",
@@ -64,6 +71,9 @@ def hello_message(*, stream_id: str, info: StreamInfo, table: Table, channels: S
         "encoding": {"msgpack": "angles: bin, little-endian float32, NaN = undefined",
                      "json": "angles: list, null = undefined"},
     }
+    if keypoints and info.keypoint_names:
+        doc["keypoints"] = {"names": list(info.keypoint_names),
+                            "image_size": None if info.image_size is None else list(info.image_size)}
     if not clinical:
         doc["warning"] = (f"table {table.id} is {table.status}: NOT VALIDATED, not for clinical use")
     return json.dumps(doc, allow_nan=False)
@@ -84,33 +94,52 @@ class EncodedFrame:
 
 
 def encode_frame(frame: AngleFrame, *, seq: int, sent_ms: int, age_ms: float | None,
-                 json_too: bool, reps: int = 0) -> EncodedFrame:
+                 json_too: bool, reps: int = 0, with_keypoints: bool = False,
+                 keypoints: Float | None = None) -> EncodedFrame:
     """Encode ``frame`` once as msgpack and, when ``json_too``, once as JSON.
 
     ``reps``: the stream's running repetition count (``core.repetitions``, knee or hip flexion).
+    ``with_keypoints``: add ``kp``, the image ``keypoints`` ``[K, 3]`` (x px, y px, confidence)
+    or None when the frame has none; without it the message has no ``kp`` key at all.
     """
     angles = np.asarray(frame.angles, dtype="<f4")
-    packed = msgpack.packb({
+    doc: dict[str, Any] = {
         "type": "frame", "seq": seq, "t": float(frame.t), "sent_ms": sent_ms, "age_ms": age_ms,
         "valid": bool(frame.valid), "reason": frame.reason, "reps": reps, "angles": angles.tobytes(),
-    }, use_bin_type=True)
+    }
+    kp = None
+    if with_keypoints and keypoints is not None:
+        kp = np.asarray(keypoints, dtype=np.float64).reshape(-1)
+        kp = np.where(np.isfinite(kp), kp, np.nan)
+    if with_keypoints:
+        doc["kp"] = None if kp is None else kp.astype("<f4").tobytes()
+    packed = msgpack.packb(doc, use_bin_type=True)
     text = None
     if json_too:
         values = [None if math.isnan(v) else round(v, 4) for v in np.asarray(frame.angles).tolist()]
-        text = json.dumps({"type": "frame", "seq": seq, "t": float(frame.t), "sent_ms": sent_ms,
-                           "age_ms": age_ms, "valid": bool(frame.valid), "reason": frame.reason,
-                           "reps": reps, "angles": values}, allow_nan=False)
+        doc = {"type": "frame", "seq": seq, "t": float(frame.t), "sent_ms": sent_ms,
+               "age_ms": age_ms, "valid": bool(frame.valid), "reason": frame.reason,
+               "reps": reps, "angles": values}
+        if with_keypoints:
+            doc["kp"] = None if kp is None else [None if math.isnan(v) else round(v, 3) for v in kp.tolist()]
+        text = json.dumps(doc, allow_nan=False)
     return EncodedFrame(msgpack=packed, json=text)
 
 
 def decode_frame(message: bytes | str) -> dict[str, Any]:
-    """A client-side decoder (the reference client and the tests): angles as a float64 array."""
+    """A client-side decoder (the reference client and the tests): angles as a float64 array,
+    ``kp`` (when present and not null) as a float64 ``[K, 3]`` array."""
     if isinstance(message, bytes):
         doc: dict[str, Any] = msgpack.unpackb(message, raw=False)
         if doc.get("type") == "frame":
             doc["angles"] = np.frombuffer(doc["angles"], dtype="<f4").astype(np.float64)
+            if doc.get("kp") is not None:
+                doc["kp"] = np.frombuffer(doc["kp"], dtype="<f4").astype(np.float64).reshape(-1, 3)
         return doc
     doc = json.loads(message)
     if doc.get("type") == "frame":
         doc["angles"] = np.array([np.nan if v is None else v for v in doc["angles"]], dtype=np.float64)
+        if doc.get("kp") is not None:
+            doc["kp"] = np.array([np.nan if v is None else v for v in doc["kp"]],
+                                 dtype=np.float64).reshape(-1, 3)
     return doc

@@ -41,6 +41,7 @@ class Settings:
     allowed_origins: tuple[str, ...] = ()
     max_camera_streams: int = 1
     instance: str = "default"  # names the shared-memory ring
+    preview: bool = False  # the server camera's image and 2D keypoints to the pages (opt-in)
     log_level: str = "info"
     extra: Mapping[str, str] = field(default_factory=dict)
 
@@ -85,7 +86,7 @@ def _is_loopback(host: str) -> bool:
 _FIELDS: dict[str, type] = {
     "host": str, "port": int, "source": str, "estimator": str, "table": str, "filter": str,
     "cutoff_hz": float, "data_dir": Path, "no_auth": bool, "allowed_origins": tuple,
-    "max_camera_streams": int, "instance": str, "log_level": str,
+    "max_camera_streams": int, "instance": str, "log_level": str, "preview": bool,
 }
 
 
@@ -106,6 +107,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-camera-streams", type=int, help="browser-camera streams admitted at once")
     p.add_argument("--instance", help="names the shared-memory ring (one per service on a host)")
     p.add_argument("--log-level", help="uvicorn log level (default info)")
+    p.add_argument("--preview", action="store_true", default=None,
+                   help="send a preview of the server's own camera (MJPEG) and its 2D keypoints to "
+                        "clinician/admin pages; off by default: no video leaves the worker")
 
 
 def settings_from(args: argparse.Namespace | None = None, env: Mapping[str, str] | None = None) -> Settings:

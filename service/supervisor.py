@@ -13,6 +13,10 @@ start (it is restarted after the backoff delay: 1 s doubling to 30 s, reset afte
 running); any -> STOPPING -> STOPPED on ``stop``; CLOSED after ``close`` (the ring is gone).
 A worker that stops reporting (hung in a driver or a model) is killed and restarted like a
 dead one: after ``stall_after_s`` of silence while running, ``STARTUP_GRACE_S`` while starting.
+
+With ``WorkerConfig.preview`` the supervisor also owns the preview slot
+(``jointangles-<instance>-preview``, service/preview.py): created with the first worker that
+needs it, kept across restarts, removed on ``close``.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from types import TracebackType
 from typing import Any, Self
 
 from service.frames import StreamInfo
+from service.preview import PreviewReader, PreviewSlot
 from service.push import PushChannel
 from service.ring_buffer import RingReader, RotationRing
 from service.sources import Backoff
@@ -87,6 +92,8 @@ class WorkerSupervisor:
         self._stall_after = stall_after_s
         self._ring = RotationRing.create(instance, slots=slots, max_segments=max_segments,
                                          max_keypoints=max_keypoints)
+        self._instance = instance
+        self._preview: PreviewSlot | None = None
         self._backoff = backoff
         self._push: PushChannel | None = None
         self._lock = threading.RLock()
@@ -179,6 +186,15 @@ class WorkerSupervisor:
         """A new reader of the ring (close it when done)."""
         return RingReader.attach(self._ring.name)
 
+    def preview_reader(self) -> PreviewReader | None:
+        """A new reader of the preview slot (close it when done); None when no worker with
+        ``preview`` was started."""
+        with self._lock:
+            slot = self._preview
+            if slot is None or self._state is WorkerState.CLOSED:
+                return None
+            return PreviewReader.attach(slot.name)
+
     def close(self) -> None:
         """Stop the worker and remove the ring; the supervisor cannot be used afterwards."""
         if self._state is WorkerState.CLOSED:
@@ -190,6 +206,8 @@ class WorkerSupervisor:
             self._state = WorkerState.CLOSED
             if self._push is not None:
                 self._push.close()
+            if self._preview is not None:
+                self._preview.close()
             self._ring.close()
 
     def __enter__(self) -> Self:
@@ -219,12 +237,15 @@ class WorkerSupervisor:
         self._release_ipc()
         if self._config.source == "push" and self._push is None:
             self._push = PushChannel(context=_CTX)
+        if self._config.preview and self._preview is None:
+            self._preview = PreviewSlot.create(self._instance)
         self._stop_event = _CTX.Event()
         self._reports = _CTX.Queue(maxsize=8)  # a fresh queue: a killed worker may leave a torn one
         self._proc = _CTX.Process(
             target=run_worker, name=f"jointangles worker ({self._config.describe()})",
             args=(self._config, self._ring.name, self._stop_event, self._reports,
-                  self._push if self._config.source == "push" else None),
+                  self._push if self._config.source == "push" else None,
+                  self._preview.name if self._config.preview and self._preview is not None else None),
             daemon=True)
         self._proc.start()
         self._state = WorkerState.STARTING

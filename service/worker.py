@@ -14,6 +14,11 @@ and writes every ``RotationFrame`` it produces into the shared-memory ring. Ever
 ``report_every`` seconds it sends a ``WorkerReport`` (counts, timings, source health) to the
 supervisor through a queue, without ever blocking on it.
 
+Preview (``WorkerConfig.preview``, off by default): after the ring write, the image just
+estimated is offered to a ``PreviewPublisher`` (service/preview.py), which publishes a
+downscaled JPEG of it, at most 15 a second, into the supervisor's preview slot; and the frames'
+``StreamInfo`` carries the images' size, so that clients can place the image keypoints.
+
 Timings (``perf_counter``): ``estimate`` is the estimator call; ``model`` the part of it spent
 inside the model, when the estimator reports it (``last_model_s``); ``overhead`` is everything
 the worker spends on a frame beyond the model, from taking the decoded frame to the end of the
@@ -30,7 +35,7 @@ import threading
 import time
 import traceback
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -38,8 +43,9 @@ import numpy as np
 
 from service.estimators import DEFAULT_ESTIMATOR, create_estimator
 from service.estimators.base import Estimator
-from service.frames import RotationFrame, StreamInfo
+from service.frames import ImageFrame, RotationFrame, StreamInfo
 from service.grabber import GrabberState, LatestFrameGrabber
+from service.preview import PreviewPublisher, PreviewWriter
 from service.push import PushChannel, PushSource
 from service.replay import ReplayProducer
 from service.ring_buffer import RingWriter
@@ -61,7 +67,8 @@ class WorkerConfig:
     browser webcam) or ``"replay:PATH.npz"`` (a recorded rotation stream; ``estimator`` unused).
     ``loop``/``pace`` apply to files (``pace``: release frames at the media rate, as a camera
     would); ``replay_speed`` to replays (0: as fast as possible); ``table`` overrides a replay's
-    table.
+    table. ``preview``: publish a downscaled JPEG of the estimated images into the preview slot
+    the supervisor gives the worker (never for replays: they have no images).
     """
 
     source: str = "demo"
@@ -71,6 +78,7 @@ class WorkerConfig:
     replay_speed: float = 1.0
     table: str | None = None
     report_every: float = 0.5
+    preview: bool = False
 
     def describe(self) -> str:
         if self.source.startswith("replay:"):
@@ -109,9 +117,14 @@ class Producer(Protocol):
 
 
 class ImagePipeline:
-    """Newest frame of ``source`` -> ``estimator`` (see module docstring)."""
+    """Newest frame of ``source`` -> ``estimator`` (see module docstring).
 
-    def __init__(self, source: FrameSource, estimator: Estimator, *, pace: bool) -> None:
+    ``last_image`` is the image of the frame ``next`` returned last. ``image_size``: stamp each
+    frame's ``StreamInfo`` with the size of its image (``StreamInfo.image_size``).
+    """
+
+    def __init__(self, source: FrameSource, estimator: Estimator, *, pace: bool,
+                 image_size: bool = False) -> None:
         self.source = source
         self.estimator = estimator
         self.info = estimator.info
@@ -119,6 +132,9 @@ class ImagePipeline:
         self.grabber = None if on_demand else LatestFrameGrabber(source, pace=pace)
         self.last_estimate_s = 0.0
         self.last_model_s: float | None = None
+        self.last_image: ImageFrame | None = None
+        self.image_size = image_size
+        self._sized: tuple[StreamInfo, StreamInfo] | None = None  # (estimator's, with the size)
 
     @property
     def finished(self) -> bool:
@@ -142,7 +158,20 @@ class ImagePipeline:
         frame = self.estimator.estimate(image)
         self.last_estimate_s = time.perf_counter() - t0
         self.last_model_s = getattr(self.estimator, "last_model_s", None)
-        return frame
+        self.last_image = image
+        return self._with_size(frame, image) if self.image_size else frame
+
+    def _with_size(self, frame: RotationFrame, image: ImageFrame) -> RotationFrame:
+        """``frame`` with its image's size in its info (one info object per size, so the ring
+        publishes a new stream only when the size changes)."""
+        h, w = image.image.shape[:2]
+        size = (int(w), int(h))
+        if frame.info.image_size == size:
+            return frame
+        sized = self._sized
+        if sized is None or sized[0] is not frame.info or sized[1].image_size != size:
+            sized = self._sized = (frame.info, replace(frame.info, image_size=size))
+        return replace(frame, info=sized[1])
 
     def close(self) -> None:
         if self.grabber is not None:
@@ -170,7 +199,7 @@ def build_producer(config: WorkerConfig, push: PushChannel | None = None) -> Ima
     except BaseException:
         source.close()
         raise
-    return ImagePipeline(source, estimator, pace=config.pace)
+    return ImagePipeline(source, estimator, pace=config.pace, image_size=config.preview)
 
 
 @dataclass
@@ -217,9 +246,10 @@ def _send(reports: Any, report: WorkerReport) -> None:
 
 
 def run_worker(config: WorkerConfig, ring_name: str, stop: Any, reports: Any,
-               push: PushChannel | None = None) -> None:
+               push: PushChannel | None = None, preview: str | None = None) -> None:
     """Child-process entry point: run until ``stop`` (an Event) is set or the source ends.
 
+    ``preview``: the name of the supervisor's preview slot, when ``config.preview`` is set.
     Exits with ``EXIT_FATAL`` after reporting the reason when the producer cannot be built.
     SIGTERM is handled as a stop request.
     """
@@ -233,9 +263,12 @@ def run_worker(config: WorkerConfig, ring_name: str, stop: Any, reports: Any,
         _flush(reports)
         os._exit(EXIT_FATAL)
     writer = RingWriter.attach(ring_name)
+    publisher = None
     try:
+        if config.preview and preview is not None and isinstance(producer, ImagePipeline):
+            publisher = PreviewPublisher(PreviewWriter.attach(preview))
         writer.set_stream(producer.info)
-        _loop(producer, writer, stats, stop, reports, config.report_every)
+        _loop(producer, writer, stats, stop, reports, config.report_every, publisher)
     except Exception:
         _send(reports, _report(producer, stats, error=traceback.format_exc(limit=5)))
         _flush(reports)
@@ -243,11 +276,13 @@ def run_worker(config: WorkerConfig, ring_name: str, stop: Any, reports: Any,
     finally:
         producer.close()
         writer.close()
+        if publisher is not None:
+            publisher.close()
         _flush(reports)
 
 
 def _loop(producer: ImagePipeline | ReplayProducer, writer: RingWriter, stats: _Stats, stop: Any,
-          reports: Any, report_every: float) -> None:
+          reports: Any, report_every: float, preview: PreviewPublisher | None = None) -> None:
     next_report = time.monotonic() + report_every
     parent = os.getppid()
     while not stop.is_set():
@@ -268,6 +303,8 @@ def _loop(producer: ImagePipeline | ReplayProducer, writer: RingWriter, stats: _
                 if model is not None:
                     stats.model.append(model)
                     stats.overhead.append(done - taken + est - model)
+                if preview is not None and producer.last_image is not None:  # after the timings
+                    preview.offer(producer.last_image, now=time.monotonic())
         finished = frame is None and (not isinstance(producer, ImagePipeline) or producer.finished)
         if time.monotonic() >= next_report or finished:
             _send(reports, _report(producer, stats, finished=finished))
