@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from core.rotations import matrix_from_axis_angle, matrix_from_rotvec
 from core.tables import JointSpec, Side, Table
 
-__all__ = ["pose_from_angles", "squat_angles", "walking_path"]
+__all__ = ["pose_from_angles", "squat_angles", "walking_angles", "walking_path"]
 
 Float = NDArray[np.float64]
 
@@ -133,6 +133,50 @@ def squat_angles(t: Float, *, reps: int, duration_s: float, depth: float = 1.0) 
         out[f"arm_add_{side}"] = np.full_like(t, -10.0)
         out[f"hip_adduction_{side}"] = np.full_like(t, -3.0)
     out["lumbar_extension"] = -5.0 - 25.0 * s
+    return out
+
+
+def _bump(phase: Float, centre: float, width: float) -> Float:
+    """A periodic Gaussian bump over the gait cycle (``phase`` in cycles), 1 at ``centre``."""
+    d = (phase - centre + 0.5) % 1.0 - 0.5
+    out: Float = np.exp(-0.5 * (d / width) ** 2)
+    return out
+
+
+def walking_angles(
+    t: Float, *, cadence: float = 110.0, knee_peak_deg: tuple[float, float] = (60.0, 60.0),
+    envelope: ArrayLike = 1.0,
+) -> dict[str, Float]:
+    """Clinical targets (degrees) of level walking at ``cadence`` steps/min; right initial
+    contact at ``t = 0`` (and every stride ``120 / cadence`` s after), the left half a cycle
+    later.
+
+    Sagittal curves per side over the cycle (0 = contact): knee flexion about 5 at contact,
+    about 18 in loading response (15 %), back near 5 in mid stance and a swing peak of
+    ``knee_peak_deg`` (right, left) at 71 %; hip flexion about 29 at contact, -10 at 45 %
+    (push-off), +30 at 95 %; ankle dorsiflexion -5 after contact, +10 in late stance, -15 at
+    push-off (64 %); shoulder flexion opposite to the hip of its side, elbows following.
+    ``envelope [T]`` (0..1) blends from standing (0) to walking (1), for gait initiation.
+    """
+    stride = 120.0 / cadence
+    env = np.broadcast_to(np.asarray(envelope, dtype=np.float64), np.shape(t))
+    out: dict[str, Float] = {}
+    for side, shift, peak in (("r", 0.0, knee_peak_deg[0]), ("l", 0.5, knee_peak_deg[1])):
+        phase = (t / stride - shift) % 1.0
+        knee = 5.0 + 13.0 * _bump(phase, 0.14, 0.05) + (peak - 5.0) * _bump(phase, 0.71, 0.085)
+        hip = 10.0 + 20.0 * np.cos(2.0 * math.pi * (phase - 0.95))
+        ankle = (-5.0 * _bump(phase, 0.06, 0.035) + 10.0 * _bump(phase, 0.42, 0.1)
+                 - 20.0 * _bump(phase, 0.64, 0.05))
+        arm = 5.0 - 0.4 * (hip - 10.0)
+        walking = {"knee_angle": knee, "hip_flexion": hip, "ankle_angle": ankle, "arm_flex": arm,
+                   "elbow_flex": 20.0 + 0.5 * (arm - 5.0)}
+        standing = {"knee_angle": 5.0, "hip_flexion": 5.0, "ankle_angle": 0.0, "arm_flex": 5.0,
+                    "elbow_flex": 15.0}
+        for joint, curve in walking.items():
+            out[f"{joint}_{side}"] = standing[joint] + env * (curve - standing[joint])
+        out[f"arm_add_{side}"] = np.full_like(t, -10.0)
+        out[f"hip_adduction_{side}"] = np.full_like(t, -3.0)
+    out["lumbar_extension"] = np.full_like(t, -3.0)
     return out
 
 

@@ -34,7 +34,9 @@ from service.sessions import (
     add_session_routes,
     invite_stream_ended,
     invite_stream_started,
+    may_watch_session,
     stop_all_recordings,
+    watched_session,
 )
 from service.settings import Settings
 from service.store import (
@@ -218,10 +220,12 @@ def _routes(app: FastAPI, rt: Runtime) -> None:
     @app.post("/api/tickets", tags=["auth"])
     def ticket(body: TicketRequest, access: Annotated[Access, requires("write_sessions")]) -> TicketResponse:
         """A single-use ticket for one WebSocket path (browsers cannot send headers there); the
-        caller's role must be allowed on that path (watching: clinician/admin; ingest, camera:
-        device/admin)."""
+        caller's role must be allowed on that path (watching: clinician/admin, and a session's
+        own device for ``/ws/sessions/{id}``; ingest, camera: device/admin)."""
         action = {"/ws/ingest": "ingest", "/ws/camera": "camera"}.get(body.path, "read_streams")
-        if not allowed(access.role, action):
+        watched = watched_session(body.path)
+        if not (allowed(access.role, action)
+                or (watched is not None and may_watch_session(rt.store, access, watched))):
             raise HTTPException(403, f"role {access.role!r} may not open {body.path}")
         return TicketResponse(ticket=rt.tickets.issue(access, body.path), path=body.path,
                               expires_in_s=rt.tickets.ttl_s)
@@ -245,7 +249,8 @@ def _routes(app: FastAPI, rt: Runtime) -> None:
 async def _ws_access(rt: Runtime, websocket: WebSocket, ticket: str | None, action: str, *,
                      session_id: str | None = None) -> Access | None:
     """Origin check, then a ticket, an invite (``?invite=``, only for ``session_id``'s own
-    streams) or an API key header; closes (HTTP 403 before accept) when refused."""
+    streams) or an API key header; closes (HTTP 403 before accept) when refused. A session's
+    stream may also be watched by the device that created it (``may_watch_session``)."""
     if not origin_allowed(websocket.headers.get("origin"), rt.settings.origins):
         await websocket.close(code=1008, reason="origin not allowed")
         return None
@@ -259,7 +264,9 @@ async def _ws_access(rt: Runtime, websocket: WebSocket, ticket: str | None, acti
         return access
     access = rt.tickets.redeem(ticket, websocket.url.path) if ticket else access_from(
         rt, websocket.headers.get("authorization"), websocket.headers.get("x-api-key"))
-    if access is None or not allowed(access.role, action):
+    if access is None or not (allowed(access.role, action) or (
+            action == "read_streams" and session_id is not None
+            and await asyncio.to_thread(may_watch_session, rt.store, access, session_id))):
         await websocket.close(code=1008, reason="a valid ticket or API key is required")
         return None
     return access

@@ -3,7 +3,8 @@
 - REST callers send ``Authorization: Bearer <key>`` (or ``X-API-Key: <key>``). Keys are verified
   by the store (hashed at rest) and carry one role; roles are ordered only where the brief says
   so: ``admin`` may do everything, ``clinician`` reads sessions and streams, ``device`` ingests,
-  runs the camera and starts/stops sessions.
+  runs the camera and starts/stops sessions. A device may also read the sessions it created
+  itself (``service.sessions.may_read_session``), so that a kiosk can show what it recorded.
 - Browsers cannot set headers on a WebSocket: they get a short-lived single-use *ticket* from
   ``POST /api/tickets`` (authenticated) and open ``/ws/...?ticket=...``. A ticket is bound to
   one path and the caller's role and expires after ``TICKET_TTL_S``.
@@ -124,9 +125,13 @@ def access_from(rt: Any, authorization: str | None, x_api_key: str | None) -> Ac
     return None if role is None else Access(role=role, actor=f"key:{key_id(key)}")
 
 
-def requires(action: str) -> Any:
-    """A FastAPI dependency: the caller's ``Access`` if its role may ``action`` (else 401/403)."""
-    if action not in PERMISSIONS:
+def requires(action: str | None) -> Any:
+    """A FastAPI dependency: the caller's ``Access`` if its role may ``action`` (else 401/403).
+
+    ``action`` None: any valid key; the route decides what its caller may do (for example
+    ``service.sessions.may_read_session``).
+    """
+    if action is not None and action not in PERMISSIONS:
         raise ValueError(f"requires: unknown action {action!r}; expected one of {sorted(PERMISSIONS)}")
 
     def dependency(request: Request, authorization: Annotated[str | None, Header()] = None,
@@ -134,7 +139,7 @@ def requires(action: str) -> Any:
         access = access_from(request.app.state.runtime, authorization, x_api_key)
         if access is None:
             raise HTTPException(401, "an API key is required (Authorization: Bearer <key>)")
-        if not allowed(access.role, action):
+        if action is not None and not allowed(access.role, action):
             raise HTTPException(403, f"role {access.role!r} may not {action.replace('_', ' ')}")
         return access
 

@@ -5,13 +5,19 @@ A session records one live stream (``/ws/live`` by default). ``start`` attaches 
 at most about a second); ``stop`` detaches it, ends the session and computes its summary from
 the raw series with a zero-phase filter (``core.summary``). Every read, export or deletion of
 a session is written to the audit log with the caller's key id.
+
+Who may read a session is one rule, ``may_read_session``: a role allowed to read sessions
+(clinician, admin), or the device key that created it (its provenance's ``created_by``), so a
+kiosk can show the summary and exports of what it recorded and nothing else.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -23,7 +29,7 @@ from pydantic import BaseModel, Field, field_validator
 from core.motfile import write_csv, write_mot
 from core.summary import summarise
 from core.tables import Table, load_table, shipped_tables
-from service.auth import Access, requires
+from service.auth import Access, allowed, requires
 from service.live import LiveFrame, LiveStream
 from service.store import (
     InviteScope,
@@ -39,11 +45,48 @@ from service.store import (
 if TYPE_CHECKING:
     from service.app import Runtime
 
-__all__ = ["ActiveRecording", "add_session_routes", "invite_stream_ended", "invite_stream_started",
-           "stop_all_recordings"]
+__all__ = ["CREATED_BY", "ActiveRecording", "add_session_routes", "invite_stream_ended",
+           "invite_stream_started", "may_read_session", "may_watch_session", "stop_all_recordings",
+           "watched_session"]
 
 log = logging.getLogger("jointangles")
 SUMMARY_VERSION = "core.summary/1"
+#: The provenance key naming who created a session: the creator's ``Access.actor`` (``key:<id>``).
+CREATED_BY = "created_by"
+
+
+def may_read_session(access: Access, session: Session, *, action: str = "read_sessions") -> bool:
+    """Whether ``access`` may read ``session``: its record, summary and exports, or with
+    ``action="read_streams"`` its live frames while it records.
+
+    A role allowed to ``action`` (clinician, admin) reads every session; a ``device`` key only
+    the sessions it created (``created_by`` in the provenance equals its actor). An invite has
+    its own rule (its session's stream only) and never counts as a creator; nor does a key
+    without a readable id (``key:unknown``), which would not tell two keys apart.
+    """
+    if allowed(access.role, action):
+        return True
+    creator = session.provenance.get(CREATED_BY)
+    return (access.role == "device" and access.session_id is None and isinstance(creator, str)
+            and creator.startswith("key:") and creator != "key:unknown" and creator == access.actor)
+
+
+def watched_session(path: str) -> str | None:
+    """The session id of a ``/ws/sessions/{id}`` path, else None."""
+    prefix = "/ws/sessions/"
+    rest = path[len(prefix):] if path.startswith(prefix) else ""
+    return rest if rest and "/" not in rest else None
+
+
+def may_watch_session(store: Store, access: Access, session_id: str) -> bool:
+    """``may_read_session`` for the live frames of ``session_id`` (False for no such session)."""
+    if allowed(access.role, "read_streams"):
+        return True
+    try:
+        session = store.get_session(session_id)
+    except NotFoundError:
+        return False
+    return may_read_session(access, session, action="read_streams")
 
 
 def _utf8(value: str) -> str:
@@ -90,6 +133,8 @@ class SessionOut(BaseModel):
     channels: list[str]
     consent: dict[str, Any]
     provenance: dict[str, Any]
+    key_figures: dict[str, Any] | None = Field(
+        default=None, description="in listings: ROM per clinical channel, repetitions, cadence (summary)")
 
 
 class InviteCreate(BaseModel):
@@ -135,7 +180,10 @@ class ActiveRecording:
 def _attach(rt: Runtime, store: Store, session: Session, stream: LiveStream) -> ActiveRecording:
     ex = stream.extractor
     assert ex.info is not None and ex.filtered is not None
-    store.start_session(session.id, stream=ex.info, channels=[c.name for c in ex.filtered.channels])
+    # what is recorded is this stream: its table and estimator, not those of the stream the
+    # session was created on (a patient's invite records their own browser's stream)
+    store.start_session(session.id, stream=ex.info, channels=[c.name for c in ex.filtered.channels],
+                        provenance=_stream_provenance(rt, stream, session.provenance))
     recorder = SessionRecorder(store, session.id)
     active = ActiveRecording(session.id, stream, recorder, None)
 
@@ -236,6 +284,20 @@ async def stop_all_recordings(rt: Runtime, *, reason: str) -> None:
     rt.recordings.clear()
 
 
+def _stream_provenance(rt: Runtime, stream: LiveStream, base: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` (kept: who created the session, ...) updated with the provenance of ``stream``:
+    its table, estimator and source."""
+    info = stream.extractor.info
+    estimator = info.estimator if info else rt.source.estimator
+    source = rt.source.describe() if stream.reader is not None else f"pushed stream ({estimator})"
+    prov = dict(base)
+    prov.update(provenance_for(_table_of(rt, stream), estimator=estimator,
+                               model_version=_model_version(estimator), filter=rt.settings.filter_spec(),
+                               source=source))
+    prov["stream"] = stream.id
+    return prov
+
+
 def _table_of(rt: Runtime, stream: LiveStream | None) -> Table:
     if stream is not None and stream.extractor.table is not None:
         return stream.extractor.table
@@ -250,6 +312,18 @@ def add_session_routes(app: FastAPI, rt: Runtime, store: Store) -> None:
         except NotFoundError:
             raise HTTPException(404, f"no session {session_id!r}") from None
 
+    def readable(session_id: str, access: Access) -> Session:
+        """The session if ``access`` may read it (``may_read_session``); else 404 for a reader of
+        every session, 403 for anyone else (who learns nothing about others' session ids)."""
+        session = None
+        with contextlib.suppress(NotFoundError):
+            session = store.get_session(session_id)
+        if session is not None and may_read_session(access, session):
+            return session
+        if allowed(access.role, "read_sessions"):
+            raise HTTPException(404, f"no session {session_id!r}")
+        raise HTTPException(403, f"role {access.role!r} may read only the sessions it created")
+
     @app.post("/api/sessions", tags=["sessions"], status_code=201)
     def create(body: SessionCreate, access: Annotated[Access, requires("write_sessions")]) -> SessionOut:
         """A new session for a subject pseudonym; consent is recorded with it."""
@@ -258,12 +332,7 @@ def add_session_routes(app: FastAPI, rt: Runtime, store: Store) -> None:
         stream = rt.streams.get(body.stream)
         if stream is None:
             raise HTTPException(404, f"no live stream {body.stream!r}")
-        table = _table_of(rt, stream)
-        info = stream.extractor.info
-        estimator = info.estimator if info else rt.source.estimator
-        prov = provenance_for(table, estimator=estimator, model_version=_model_version(estimator),
-                              filter=rt.settings.filter_spec(), source=rt.source.describe())
-        prov["stream"] = body.stream
+        prov = _stream_provenance(rt, stream, {CREATED_BY: access.actor})
         session = store.create_session(subject=body.subject, exercise=body.exercise, notes=body.notes,
                                        consent=body.consent.model_dump(), provenance=prov)
         store.audit(actor=access.actor, action="create", session_id=session.id, subject=session.subject)
@@ -347,19 +416,23 @@ def add_session_routes(app: FastAPI, rt: Runtime, store: Store) -> None:
                                    state=state, limit=limit, offset=offset)
         store.audit(actor=access.actor, action="list", subject=subject,
                     detail={"exercise": exercise, "count": len(page.items)})
-        return SessionPage(items=[_out(s) for s in page.items], total=page.total, limit=page.limit,
+        items = [_out(s).model_copy(update={"key_figures": _key_figures(_summary_data(store, s.id))})
+                 for s in page.items]
+        return SessionPage(items=items, total=page.total, limit=page.limit,
                            offset=page.offset)
 
     @app.get("/api/sessions/{session_id}", tags=["sessions"])
-    def read(session_id: str, access: Annotated[Access, requires("read_sessions")]) -> SessionOut:
-        session = get(session_id)
+    def read(session_id: str, access: Annotated[Access, requires(None)]) -> SessionOut:
+        """One session (clinician, admin; a device: the sessions it created)."""
+        session = readable(session_id, access)
         store.audit(actor=access.actor, action="read", session_id=session_id, subject=session.subject)
         return _out(session)
 
     @app.get("/api/sessions/{session_id}/summary", tags=["sessions"])
-    def summary(session_id: str, access: Annotated[Access, requires("read_sessions")]) -> dict[str, Any]:
-        """The session's summary (recomputed when missing, e.g. after an interruption)."""
-        session = get(session_id)
+    def summary(session_id: str, access: Annotated[Access, requires(None)]) -> dict[str, Any]:
+        """The session's summary (recomputed when missing, e.g. after an interruption); who may
+        read it as for the session."""
+        session = readable(session_id, access)
         store.audit(actor=access.actor, action="read_summary", session_id=session_id, subject=session.subject)
         stored = store.get_summary(session_id)
         if stored is not None:
@@ -369,7 +442,7 @@ def add_session_routes(app: FastAPI, rt: Runtime, store: Store) -> None:
         return summarise_session(store, session_id)
 
     def export(session_id: str, access: Access, fmt: str, series: str) -> tuple[Session, np.ndarray, Any]:
-        session = get(session_id)
+        session = readable(session_id, access)
         data = store.read_series(session_id)
         store.audit(actor=access.actor, action=f"export_{fmt}", session_id=session_id,
                     subject=session.subject, detail={"series": series, "frames": data.n})
@@ -378,7 +451,7 @@ def add_session_routes(app: FastAPI, rt: Runtime, store: Store) -> None:
         return session, angles, data
 
     @app.get("/api/sessions/{session_id}/angles.csv", tags=["sessions"], response_class=PlainTextResponse)
-    def angles_csv(session_id: str, access: Annotated[Access, requires("read_sessions")],
+    def angles_csv(session_id: str, access: Annotated[Access, requires(None)],
                    series: Annotated[str, Query(pattern="^(raw|filtered)$")] = "filtered") -> Response:
         """``time,<channels>`` in degrees; ``series`` raw or (live-)filtered."""
         session, angles, data = export(session_id, access, "csv", series)
@@ -386,7 +459,7 @@ def add_session_routes(app: FastAPI, rt: Runtime, store: Store) -> None:
                         headers={"Content-Disposition": f'attachment; filename="{session_id}.csv"'})
 
     @app.get("/api/sessions/{session_id}/angles.mot", tags=["sessions"], response_class=PlainTextResponse)
-    def angles_mot(session_id: str, access: Annotated[Access, requires("read_sessions")],
+    def angles_mot(session_id: str, access: Annotated[Access, requires(None)],
                    series: Annotated[str, Query(pattern="^(raw|filtered)$")] = "filtered") -> Response:
         """An OpenSim motion file (degrees)."""
         session, angles, data = export(session_id, access, "mot", series)
@@ -479,6 +552,7 @@ def _import(store: Store, access: Access, body: bytes, *, subject: str, exercise
         raise HTTPException(422, f"cannot extract the recording with table {table_id!r}: {exc}") from None
     prov = provenance_for(tab, estimator=f"import ({rec.source or 'offline estimator'})", model_version=None,
                           filter=FilterSpec(), source="upload")
+    prov[CREATED_BY] = access.actor
     session = store.create_session(subject=subject, exercise=exercise, notes=notes,
                                    consent={"given": True, "by": consent_by, "text": "confirmed on upload"},
                                    provenance=prov)
@@ -519,6 +593,11 @@ def _text(writer: Any, t: np.ndarray, angles: np.ndarray, names: Any) -> str:
         path = Path(d) / "out"
         writer(path, t, angles, list(names))
         return path.read_text(encoding="utf-8")
+
+
+def _summary_data(store: Store, session_id: str) -> Any:
+    summary = store.get_summary(session_id)
+    return None if summary is None else summary.data
 
 
 def _key_figures(summary: Any) -> dict[str, Any]:

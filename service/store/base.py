@@ -402,10 +402,11 @@ class Store(Protocol):
         """Newest first; ``since <= created_at < until`` (Unix seconds), exact subject/exercise."""
         ...
 
-    def start_session(self, session_id: str, *, stream: StreamInfo,
-                      channels: Sequence[str]) -> Session:
+    def start_session(self, session_id: str, *, stream: StreamInfo, channels: Sequence[str],
+                      provenance: Mapping[str, Any] | None = None) -> Session:
         """CREATED -> RECORDING, fixing the layout of its frames: ``stream.segments`` (J) and
-        the angle ``channels`` (K)."""
+        the angle ``channels`` (K); ``provenance``, when given, replaces the session's with
+        that of the stream actually recorded (table, estimator)."""
         ...
 
     def stop_session(self, session_id: str) -> Session:

@@ -247,20 +247,24 @@ class SqliteStore:
                                 (*args, limit, offset)).fetchall()
         return Page(tuple(_session(r) for r in rows), total, limit, offset)
 
-    def start_session(self, session_id: str, *, stream: StreamInfo,
-                      channels: Sequence[str]) -> Session:
+    def start_session(self, session_id: str, *, stream: StreamInfo, channels: Sequence[str],
+                      provenance: Mapping[str, Any] | None = None) -> Session:
         """CREATED -> RECORDING; fixes the frame layout: J = ``len(stream.segments)``, K =
-        ``len(channels)``, P = ``len(stream.keypoint_names)``."""
+        ``len(channels)``, P = ``len(stream.keypoint_names)``; ``provenance`` (optional)
+        replaces the session's."""
         if not isinstance(stream, StreamInfo):
             raise ValueError(f"stream: expected a StreamInfo, got {type(stream).__name__}")
         names = tuple(channels)
         if not all(isinstance(c, str) and c for c in names) or len(set(names)) != len(names):
             raise ValueError(f"channels: expected unique non-empty names, got {names}")
-        self._transition(session_id, SessionState.RECORDING,
-                         "started_at = ?, stream = ?, channels = ?, n_channels = ?, n_segments = ?, "
-                         "n_keypoints = ?",
-                         (self._clock(), stream_to_json(stream), dumps("channels", list(names)),
-                          len(names), len(stream.segments), len(stream.keypoint_names)))
+        sets = ("started_at = ?, stream = ?, channels = ?, n_channels = ?, n_segments = ?, "
+                "n_keypoints = ?")
+        args: tuple[Any, ...] = (self._clock(), stream_to_json(stream), dumps("channels", list(names)),
+                                 len(names), len(stream.segments), len(stream.keypoint_names))
+        if provenance is not None:
+            sets += ", provenance = ?"
+            args += (dumps_object("provenance", provenance),)
+        self._transition(session_id, SessionState.RECORDING, sets, args)
         return self.get_session(session_id)
 
     def stop_session(self, session_id: str) -> Session:

@@ -104,8 +104,9 @@ def test_roles_and_the_audit_log(store: SqliteStore) -> None:
         assert http.post(f"/api/sessions/{sid}/start", headers=h(Role.DEVICE)).status_code == 200
         time.sleep(1.0)
         assert http.post(f"/api/sessions/{sid}/stop", headers=h(Role.DEVICE)).status_code == 200
-        # a device records but may not read patients' data
-        assert http.get(f"/api/sessions/{sid}", headers=h(Role.DEVICE)).status_code == 403
+        # a device records and reads back what it recorded (tests/service/test_kiosk.py), but
+        # may not list patients' sessions
+        assert http.get(f"/api/sessions/{sid}", headers=h(Role.DEVICE)).status_code == 200
         assert http.get("/api/sessions", headers=h(Role.DEVICE)).status_code == 403
         # a clinician reads and exports but may not delete or see the audit log
         assert http.get(f"/api/sessions/{sid}", headers=h(Role.CLINICIAN)).status_code == 200
