@@ -24,7 +24,9 @@ clock. Definitions (foot contacts are not observed, so everything rests on the k
   stride around it, in 0..1 (0.5 for an alternating gait, near 0 or 1 when both knees flex
   together).
 - *walking speed* (m/s): horizontal path length of the low-passed root over the time it covers,
-  horizontal meaning perpendicular to ``up``; only for a metric root. *Stride length*
+  horizontal meaning perpendicular to ``up``, between the first and the last gait-cycle contact
+  of either side (the whole record when no cycle was found), so standing before and after a
+  walk-past does not count; only for a metric root. *Stride length*
   ``= speed * stride time`` (m).
 
 Undefined numbers are NaN.
@@ -33,7 +35,7 @@ Undefined numbers are NaN.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -267,7 +269,11 @@ def analyse_gait(
             strides += kept
     right, left = per_side.get("r"), per_side.get("l")
     stride = float(np.mean(strides)) if strides else math.nan
-    speed = math.nan if root is None else walking_speed(t_arr, root, up=up, max_gap_s=spec.max_gap_s)
+    speed = math.nan
+    if root is not None:
+        within = _walking_span(t_arr, per_side.values())
+        speed = walking_speed(t_arr[within], np.asarray(root, dtype=np.float64)[within], up=up,
+                              max_gap_s=spec.max_gap_s)
     return GaitSummary(
         steps=sum(g.steps for g in per_side.values()),
         cadence_steps_per_min=120.0 / stride if stride > 0 else math.nan,
@@ -283,6 +289,15 @@ def analyse_gait(
         right=right,
         left=left,
     )
+
+
+def _walking_span(t: Float, sides: Iterable[GaitSide]) -> NDArray[np.bool_]:
+    """Samples from the first gait-cycle contact to the last (of either side); all samples when
+    no cycle was found. Standing before or after the walk must not lower the walking speed."""
+    contacts = [c for side in sides for c in side.contacts_s]
+    if len(contacts) < 2:
+        return np.ones(t.shape, dtype=bool)
+    return (t >= min(contacts)) & (t <= max(contacts))
 
 
 def looks_like_walking(gait: GaitSummary, spec: GaitSpec | None = None) -> bool:

@@ -230,14 +230,19 @@ def summarise_session(store: Store, session_id: str, *, latency_ms: list[float] 
     channels: list[Any] = list(session.channels)
     table_id = session.provenance.get("table", {}).get("id") if isinstance(
         session.provenance.get("table"), dict) else None
+    up: tuple[float, ...] = (0.0, 1.0, 0.0)
     if table_id:
         try:
             table = load_table(str(table_id))
             by_name = {c.name: c for c in table.channels}
             channels = [by_name.get(n, n) for n in session.channels]
+            up = tuple(float(v) for v in table.skeleton.up)
         except Exception:  # a table no longer shipped: names only
             pass
+    # root: metres, stored only for estimators that give a root (MediaPipe gives none, so its
+    # sessions have no walking speed); ``up`` is the body model's vertical
     summary = summarise(series.t, series.raw.astype(np.float64), channels, valid=series.valid,
+                        root=None if series.root is None else series.root.astype(np.float64), up=up,
                         activity=session.exercise or None,
                         latency_ms=np.asarray(latency_ms) if latency_ms else None)
     data = summary.to_dict()

@@ -60,9 +60,8 @@ def test_the_walk_example_is_summarised_as_a_walk() -> None:
     assert g.right.knee_rom_deg > g.left.knee_rom_deg + 3.0  # swing peaks 62 vs 56 degrees
     assert g.knee_rom_symmetry_pct == pytest.approx(10.0, abs=3.0)
     assert g.hip_rom_symmetry_pct == pytest.approx(0.0, abs=1.5)
-    # the speed is over all the time the root is seen, the 1.5 s of standing included ...
-    walked = gen.SPEED_M_S * (gen.WALK_S - gen.RAMP_S / 2)
-    assert g.walking_speed_m_s == pytest.approx(walked / (gen.STAND_S + gen.WALK_S), abs=0.05)
+    # the speed is over the gait cycles: the 1.5 s of standing before them does not count ...
+    assert g.walking_speed_m_s == pytest.approx(gen.SPEED_M_S, abs=0.08)
     # ... and the generator's 1.2 m/s over the walk itself
     walking = (rec.t >= gen.STAND_S + gen.RAMP_S) & ~gone
     part = summarise(series.t[walking], series.angles[walking], series.channels, root=rec.root[walking],
