@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import itertools
 import os
-import shutil
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -29,30 +28,18 @@ from service.app import create_app
 from service.settings import Settings
 from service.store import SqliteStore
 from service.worker import WorkerConfig
+from tests.browser.chromium import (
+    DEMO_CLIP,
+    LOOPBACK_FLAGS,
+    chromium_executable,
+    fake_camera_flags,
+    y4m_from_video,
+)
 from tests.service.serving import free_port, running
 
 ROOT = Path(__file__).resolve().parents[2]
 ARTIFACTS = ROOT / "test-artifacts" / "browser"
 _count = itertools.count()
-
-LOOPBACK_FLAGS = [
-    "--no-sandbox",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--no-first-run",
-    "--disable-default-apps",
-    "--disable-sync",
-    "--no-pings",
-    "--disable-quic",
-    "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
-    "--enable-unsafe-swiftshader",  # WebGL2 must exist for MediaPipe's first pipeline step
-]
-
-
-def chromium_executable() -> str | None:
-    path = os.environ.get("JOINTANGLES_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
-    return path if Path(path).exists() else None
-
 
 def _require_browser() -> str:
     path = chromium_executable()
@@ -183,39 +170,12 @@ def temp_dir() -> Path:
     return Path(tempfile.mkdtemp(prefix="jointangles-browser-"))
 
 
-DEMO_CLIP = ROOT / "service" / "assets" / "demo_walk.mp4"
-
-
-def y4m_from_video(video: Path, out: Path, *, size: tuple[int, int] = (640, 360)) -> Path:
-    """The clip as a .y4m file (I420, 30 fps) for Chromium's ``--use-file-for-fake-video-capture``."""
-    import cv2
-
-    cap = cv2.VideoCapture(str(video))
-    w, h = size
-    with out.open("wb") as f:
-        f.write(f"YUV4MPEG2 W{w} H{h} F30:1 Ip A1:1 C420jpeg\n".encode())
-        n = 0
-        while True:
-            ok, frame = cap.read()
-            if not ok:
-                break
-            small = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
-            yuv = cv2.cvtColor(small, cv2.COLOR_BGR2YUV_I420)
-            f.write(b"FRAME\n")
-            f.write(yuv.tobytes())
-            n += 1
-    cap.release()
-    if n == 0:
-        raise RuntimeError(f"could not read any frame of {video}")
-    return out
-
 
 @pytest.fixture(scope="session")
 def camera_browser(playwright_session: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     """Chromium whose camera is the bundled walking clip (Chromium's fake capture device)."""
     clip = y4m_from_video(DEMO_CLIP, tmp_path_factory.mktemp("camera") / "demo_walk.y4m")
-    b = launch(playwright_session, "--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
-               f"--use-file-for-fake-video-capture={clip}")
+    b = launch(playwright_session, *fake_camera_flags(clip))
     yield b
     b.close()
 

@@ -11,12 +11,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+import httpx
 import msgpack
 import numpy as np
 
 from core.recording import Recording, save_recording
 from core.synthetic import pose_from_angles, squat_angles
 from core.tables import load_table
+from service.store import Role
+from service.worker import WorkerConfig
 from tests.browser.conftest import ROOT, SocketLog, artifact, guarded_page, replay
 from tests.service.serving import free_port
 
@@ -173,3 +176,66 @@ def _wait_http(port: int, timeout: float = 30.0) -> bool:
         except OSError:
             time.sleep(0.2)
     raise AssertionError(f"the server did not listen on port {port}")
+
+
+def test_a_patient_link_records_their_own_session_from_their_webcam(camera_browser: Any, serve: Any) -> None:
+    with serve(replay(SQUAT)) as server:  # keys required
+        _, clinician = server.store.create_api_key(name="physio", role=Role.CLINICIAN)
+        http = httpx.Client(base_url=server.base, headers={"Authorization": f"Bearer {clinician}"})
+        session = http.post("/api/sessions", json={"subject": "P-home", "exercise": "squats",
+                                                   "consent": {"given": True, "by": "physio"}}).json()
+        invite = http.post(f"/api/sessions/{session['id']}/invites", json={"ttl_s": 600}).json()
+        with guarded_page(camera_browser, "live-patient", permissions=["camera"]) as (page, _):
+            log = SocketLog()
+            log.attach(page)
+            page.goto(f"{server.base}/live?session={session['id']}&invite={invite['token']}")
+            page.wait_for_function(ANSWERED, timeout=60000)
+            assert not page.is_visible("#key-dialog")  # the link is all a patient needs
+            assert page.is_disabled("[data-testid=source]")
+            page.get_by_test_id("finish").click()
+            page.wait_for_function("window.live.streamState === 'finished'")
+        deadline = time.monotonic() + 10
+        while (done := http.get(f"/api/sessions/{session['id']}").json())["state"] == "recording":
+            assert time.monotonic() < deadline, "the session did not end when the patient finished"
+            time.sleep(0.2)
+        summary = http.get(f"/api/sessions/{session['id']}/summary")
+        http.close()
+    assert all("invite=" in u and "ticket=" not in u for u in log.urls if "/ws/" in u)
+    assert done["state"] == "stopped" and done["n_frames"] >= 20
+    assert done["provenance"]["table"]["id"] == "mediapipe_landmarks"
+    assert summary.status_code == 200
+
+
+def test_a_target_band_set_by_the_clinician_says_inside_or_outside_in_words(browser: Any, serve: Any) -> None:
+    with serve(replay(SQUAT), no_auth=True) as server, guarded_page(browser, "live-targets") as (page, _):
+        page.goto(f"{server.base}/live?exercise=squat&targets=knee_angle:-20-200")
+        page.wait_for_function("window.live.streamState === 'live'", timeout=15000)
+        page.wait_for_function("document.querySelector('[data-testid=band-knee_angle_r]').textContent"
+                               ".includes('IN RANGE')", timeout=5000)
+        assert page.get_attribute("[data-testid=card-knee_angle_r]", "data-band") == "inside"
+        page.click("#targets-button")
+        page.fill("[data-testid=target-lo-knee_angle]", "300")
+        page.fill("[data-testid=target-hi-knee_angle]", "320")
+        page.click("#targets-apply")
+        page.wait_for_function("document.querySelector('[data-testid=band-knee_angle_r]').textContent"
+                               ".includes('BELOW TARGET')", timeout=5000)
+        assert "targets=knee_angle%3A300-320" in page.url  # the link carries the clinician's band
+
+
+def test_the_server_camera_preview_shows_the_image_with_the_skeleton(browser: Any, serve: Any) -> None:
+    with serve(WorkerConfig(source="demo"), no_auth=True, preview=True) as server, \
+            guarded_page(browser, "live-preview") as (page, _):
+        page.goto(f"{server.base}/live?exercise=gait")
+        page.wait_for_function("(() => { const i = document.querySelector('[data-testid=preview]');"
+                               " return !i.hidden && i.naturalWidth > 0; })()", timeout=30000)
+        page.wait_for_function("window.live.latest && window.live.latest.valid && window.live.latest.kp",
+                               timeout=30000)
+        page.wait_for_timeout(300)
+        drawn = page.evaluate("""(() => { const c = document.querySelector('[data-testid=overlay]');
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; })()""")
+        assert page.is_hidden("[data-testid=video]")
+        assert "geometric" in page.inner_text("[data-testid=warning]")  # MediaPipe: not validated
+        assert "not validated" in page.inner_text("[data-testid=card-knee_angle_r]").lower()
+        page.screenshot(path=str(artifact("live-preview.png")))
+    assert drawn > 200, "no skeleton was drawn over the preview"

@@ -30,6 +30,16 @@ export function forgetKey() {
   localStorage.removeItem(KEY);
 }
 
+/** An ApiError with the server's `detail` text (FastAPI's error body) when it sent one. */
+async function errorOf(res) {
+  let detail = res.statusText;
+  try {
+    const doc = await res.json();
+    detail = typeof doc.detail === "string" ? doc.detail : JSON.stringify(doc.detail);
+  } catch { /* not JSON */ }
+  return new ApiError(res.status, detail);
+}
+
 export class Api {
   /** @param {{key?: string, invite?: string}} opts */
   constructor({ key = storedKey(), invite = "" } = {}) {
@@ -47,14 +57,7 @@ export class Api {
     const init = { method, headers: this.headers(body === undefined ? {} : { "Content-Type": "application/json" }) };
     if (body !== undefined) init.body = JSON.stringify(body);
     const res = await fetch(path, init);
-    if (!res.ok) {
-      let detail = res.statusText;
-      try {
-        const doc = await res.json();
-        detail = typeof doc.detail === "string" ? doc.detail : JSON.stringify(doc.detail);
-      } catch { /* not JSON */ }
-      throw new ApiError(res.status, detail);
-    }
+    if (!res.ok) throw await errorOf(res);
     if (res.status === 204) return null;
     const type = res.headers.get("content-type") || "";
     return type.includes("json") ? res.json() : res.text();
@@ -96,7 +99,7 @@ export class Api {
   /** Download a text export with the key header (no key in the URL), saved as `filename`. */
   async download(path, filename) {
     const res = await fetch(path, { headers: this.headers() });
-    if (!res.ok) throw new ApiError(res.status, res.statusText);
+    if (!res.ok) throw await errorOf(res);
     const blob = await res.blob();
     const a = document.createElement("a");
     a.href = URL.createObjectURL(blob);
@@ -121,6 +124,7 @@ export async function signIn(api, dialog) {
     if (who) storeKey(key.value, key.remember);
     else dialog.querySelector(".key-error").textContent = "That key was not accepted. Try again.";
   }
+  dialog.querySelector(".key-error").textContent = "";
   return who;
 }
 

@@ -204,7 +204,7 @@ function render() {
   const live = state.streamState === "live";
   const person = live && f && f.valid;
   banner(live ? (f && !f.valid ? `No person in view${f.reason ? ` (${f.reason})` : ""}. Step into the camera's view.` : "")
-    : state.statusText, !live && state.streamState !== "connecting");
+    : state.statusText, !live && !["connecting", "finished"].includes(state.streamState));
   if (!f || (f.seq === state.renderedSeq && live)) {
     if (!live) blankCards();
     return;
@@ -400,6 +400,17 @@ function stopAll() {
   layout();
 }
 
+/** A patient ends their session: the connection closes, so the server ends and summarises it. */
+function finish() {
+  stopAll();
+  for (const track of $("video").srcObject?.getTracks() || []) track.stop();
+  $("finish").hidden = true;
+  state.streamState = "finished";
+  state.statusText = "Session finished and saved. Thank you — you can close this page.";
+  $("status").textContent = "Finished";
+  $("status").dataset.state = "ended";
+}
+
 async function start() {
   stopAll();
   const src = state.source;
@@ -422,6 +433,10 @@ async function main() {
     state.reps.lastRom = null;
     state.renderedSeq = null;
   };
+  if (invite) {
+    $("finish").hidden = false;
+    $("finish").onclick = finish;
+  }
   updateUrl();
   if (!invite) await signIn(api, $("key-dialog"));
   requestAnimationFrame(render);

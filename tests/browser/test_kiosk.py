@@ -1,0 +1,319 @@
+"""The walk-past gait screening kiosk in real headless Chromium, against the real app on loopback.
+
+The source is ``examples/walk_soma.npz`` replayed at 2x in a loop: 1.5 s standing, 8 s walking at
+110 steps/min, 2 s with nobody in view. A test starts the kiosk while nobody is in view, so that
+the recording holds the whole walk and stops by itself on the empty tail that follows it.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import time
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from playwright.sync_api import expect
+
+from service.store import Role
+from tests.browser.conftest import ROOT, artifact, guarded_page, replay, temp_dir
+
+GENERATOR = ROOT / "examples" / "make_walk_soma.py"
+WALK = ROOT / "examples" / "walk_soma.npz"
+SPEED = 2.0
+ELAPSED = "Number(document.getElementById('elapsed').textContent)"  # the recording's seconds on screen
+
+
+def _generator() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("make_walk_soma", GENERATOR)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def walk_recording() -> tuple[Path, float]:
+    """The example walk (regenerated into a temporary folder when it is missing) and its cadence."""
+    gen = _generator()
+    if WALK.exists():
+        return WALK, float(gen.CADENCE)
+    from core.recording import save_recording
+
+    path = temp_dir() / "walk_soma.npz"
+    save_recording(path, gen.build(), float32=True)
+    return path, float(gen.CADENCE)
+
+
+def state(page: Any) -> str:
+    return str(page.evaluate("window.kiosk.state"))
+
+
+def wait_state(page: Any, name: str, timeout_s: float) -> None:
+    page.wait_for_function(f"window.kiosk.state === {name!r}", timeout=timeout_s * 1000)
+
+
+def number(text: str) -> float:
+    match = re.search(r"-?\d+(?:\.\d+)?", text)
+    assert match, f"no number in {text!r}"
+    return float(match.group())
+
+
+def page_errors(guard: Any) -> list[str]:
+    """Script errors and failed loads, except the 401s of asking for a key (expected)."""
+    return [line for line in guard.console
+            if line.startswith(("pageerror", "error")) and "status of 401" not in line]
+
+
+def pdf_pages(pdf: bytes) -> int:
+    return len(re.findall(rb"/Type\s*/Page(?![a-zA-Z])", pdf))
+
+
+def check_summary(page: Any, cadence: float) -> dict[str, Any]:
+    """The summary screen shows the walk's figures and both sides' knee and hip waveforms."""
+    summary: dict[str, Any] = page.evaluate("window.kiosk.summary")
+    gait = summary["gait"]
+    shown = number(page.get_by_test_id("cadence").inner_text())
+    assert abs(shown - cadence) <= 0.1 * cadence, f"cadence {shown} steps/min, the walk has {cadence}"
+    assert abs(shown - gait["cadence_steps_per_min"]) < 0.51
+    steps = page.get_by_test_id("steps").inner_text()
+    assert steps == str(gait["steps"]) and gait["steps"] >= 8, (steps, gait["steps"])
+    # the synthetic walk's root is metric: its 1.2 m/s, over the gait cycles only
+    assert gait["walking_speed_m_s"] is not None and abs(gait["walking_speed_m_s"] - 1.2) < 0.1, gait
+    expect(page.get_by_test_id("speed")).to_have_text(f"{gait['walking_speed_m_s']:.2f}")
+    assert abs(number(page.get_by_test_id("stride-time").inner_text()) - 120 / cadence) < 0.1
+    for side, suffix in (("right", "r"), ("left", "l")):
+        waves = gait[side]["waveforms"]
+        for joint in ("knee_angle", "hip_flexion"):
+            assert len(waves[f"{joint}_{suffix}"]["mean"]) == 101, (side, joint)
+            assert len(waves[f"{joint}_{suffix}"]["sd"]) == 101, (side, joint)
+    for plot in ("plot-knee", "plot-hip"):
+        assert page.locator(f"[data-testid={plot}] canvas").count() >= 1, f"{plot}: no uPlot canvas"
+    note = page.locator("#plot-knee-note").inner_text()
+    assert "right" in note and "left" in note and "Not enough" not in note, note
+    legend = page.get_by_test_id("plot-legend").inner_text()
+    assert "Right" in legend and "solid" in legend and "Left" in legend and "dashed" in legend, legend
+    assert "symmetric" in page.get_by_test_id("sym-knee").inner_text()
+    assert "% of frames had a person in view" in page.get_by_test_id("quality-valid").inner_text()
+    assert page.get_by_test_id("sum-none").is_hidden()
+    return summary
+
+
+def test_walk_past_runs_end_to_end_and_resets_for_the_next_person(browser: Any, serve: Any) -> None:
+    walk, cadence = walk_recording()
+    with serve(replay(walk, speed=SPEED, loop=True), no_auth=True) as server, \
+            guarded_page(browser, "kiosk") as (page, guard):
+        t_open = time.monotonic()
+        page.goto(f"{server.base}/kiosk?countdown=1")
+        page.wait_for_function("window.kiosk && window.kiosk.ready", timeout=10_000)
+        assert state(page) == "instructions"
+        expect(page.get_by_test_id("key-dialog")).to_be_hidden()  # no key in no-auth mode
+        expect(page.get_by_test_id("stream-status")).to_have_text("Connected", timeout=10_000)
+        expect(page.get_by_test_id("start")).to_be_disabled()  # consent first
+        page.get_by_test_id("consent").check()
+        expect(page.get_by_test_id("start")).to_be_enabled()
+        expect(page.get_by_test_id("start")).to_be_focused()
+        # start while nobody is in view (the replay's empty tail): the whole walk comes next
+        expect(page.get_by_test_id("live-person")).to_have_attribute("data-person", "absent", timeout=15_000)
+        expect(page.get_by_test_id("live-person")).to_contain_text("Nobody in view")
+        expect(page.get_by_test_id("not-validated")).to_be_hidden()  # soma_gemx is published
+        page.screenshot(path=str(artifact("kiosk-instructions.png")))
+        t_start = time.monotonic()
+        page.keyboard.press("Space")
+        assert state(page) == "countdown"
+        expect(page.get_by_test_id("countdown")).to_have_text("1")
+        expect(page.get_by_test_id("announce")).to_have_text("1")
+        wait_state(page, "recording", 5)
+        expect(page.get_by_test_id("rec-person")).to_have_attribute("data-person", "present", timeout=5_000)
+        assert page.locator("[data-testid=trace] canvas").count() >= 1
+        page.wait_for_function(f"{ELAPSED} > 1")
+        page.screenshot(path=str(artifact("kiosk-recording.png")))
+        session_id = page.evaluate("window.kiosk.sessionId")
+        assert session_id and server.store.get_session(session_id).subject.startswith("kiosk-")
+        wait_state(page, "summary", 25)
+        t_summary = time.monotonic()
+        assert page.evaluate("window.kiosk.stopReason") == "walked past"
+        recorded_s = page.evaluate("window.kiosk.recordedS")
+        session = server.store.get_session(session_id)
+        assert re.fullmatch(r"kiosk-\d{8}-\d{6}", session.subject), session.subject
+        assert session.exercise == "gait screening"
+        assert session.consent == {"given": True, "by": "kiosk", "text": "walk-past screening at the kiosk"}
+        assert session.state.value == "stopped"
+
+        summary = check_summary(page, cadence)
+        assert session.subject in page.get_by_test_id("sum-meta").inner_text()
+        expect(page.get_by_test_id("done")).to_be_focused()
+        page.screenshot(path=str(artifact("kiosk-summary.png")))
+        page.set_viewport_size({"width": 1920, "height": 1080})
+        page.wait_for_timeout(400)  # the plots are redrawn for the new size
+        assert page.locator("[data-testid=plot-knee] canvas").count() >= 1
+        page.screenshot(path=str(artifact("kiosk-summary-1080.png")))
+        page.set_viewport_size({"width": 794, "height": 1123})  # A4 at 96 dpi, as printed
+        page.emulate_media(media="print")
+        page.wait_for_timeout(300)
+        page.screenshot(path=str(artifact("kiosk-print.png")), full_page=True)
+        pdf = page.pdf(format="A4", print_background=True)
+        artifact("kiosk-report.pdf").write_bytes(pdf)
+        assert pdf_pages(pdf) == 1, f"the printed report has {pdf_pages(pdf)} pages"
+        page.emulate_media(media="screen")
+
+        page.get_by_test_id("done").click()
+        assert state(page) == "instructions"
+        cleared = page.evaluate("[window.kiosk.summary, window.kiosk.sessionId, window.kiosk.subject]")
+        assert cleared == [None] * 3
+        assert page.locator("#screen-summary canvas").count() == 0
+        assert page.get_by_test_id("tiles").inner_text() == ""
+        assert page.get_by_test_id("sum-meta").inner_text() == ""
+        expect(page.get_by_test_id("consent")).not_to_be_checked()
+        expect(page.get_by_test_id("start")).to_be_disabled()
+        assert summary["quality"]["valid_fraction"] < 1  # the empty tail is in the recording
+        assert not page_errors(guard)
+        print(f"\nkiosk timings (replay at {SPEED}x): page ready {t_start - t_open:.1f} s after opening; "
+              f"Start to summary {t_summary - t_start:.1f} s (countdown 1 s, recorded {recorded_s:.1f} s, "
+              f"{summary['quality']['duration_s']:.1f} s of stream time); cadence "
+              f"{summary['gait']['cadence_steps_per_min']:.1f}, {summary['gait']['steps']} steps")
+
+
+def test_a_device_key_is_asked_once_and_the_flow_works_with_it(browser: Any, serve: Any) -> None:
+    walk, cadence = walk_recording()
+    with serve(replay(walk, speed=SPEED, loop=True), no_auth=False) as server, \
+            guarded_page(browser, "kiosk-device") as (page, guard):
+        _, key = server.store.create_api_key(name="kiosk bay 1", role=Role.DEVICE)
+        valid: list[bool] = []  # the replay's frames as the server extracts them (for timing the start)
+        arrived: list[float] = []  # ... and when (wall clock)
+
+        def listener(frame: Any) -> None:
+            arrived.append(time.time())
+            valid.append(frame.raw.valid)
+
+        server.runtime.streams["live"].listeners.append(listener)
+
+        page.goto(f"{server.base}/kiosk?countdown=2&reset=3")
+        dialog = page.get_by_test_id("key-dialog")
+        expect(dialog).to_be_visible(timeout=10_000)
+        page.get_by_test_id("key-input").fill("jak_nothing_wrong")
+        page.get_by_test_id("key-submit").click()
+        expect(dialog.locator(".key-error")).to_contain_text("not accepted")
+        page.screenshot(path=str(artifact("kiosk-key.png")))
+        expect(page.get_by_test_id("key-remember")).to_be_checked()
+        page.get_by_test_id("key-input").fill(key)
+        page.get_by_test_id("key-submit").click()
+        page.wait_for_function("window.kiosk.ready", timeout=10_000)
+        expect(dialog).to_be_hidden()
+        assert page.evaluate("localStorage.getItem('jointangles.key')") == key
+        page.reload()  # remembered on this device: not asked again
+        page.wait_for_function("window.kiosk && window.kiosk.ready", timeout=10_000)
+        expect(dialog).to_be_hidden()
+        # a device key may not watch /ws/live: the camera's state comes from /health
+        expect(page.get_by_test_id("live-person")).to_have_attribute("data-person", "hidden")
+        expect(page.get_by_test_id("stream-status")).to_have_text("Connected", timeout=10_000)
+
+        # Escape during the countdown cancels it; no session is created
+        page.get_by_test_id("consent").check()
+        page.keyboard.press("Enter")
+        assert state(page) == "countdown"
+        expect(page.get_by_test_id("countdown")).to_have_text("2")
+        page.screenshot(path=str(artifact("kiosk-countdown.png")))
+        page.keyboard.press("Escape")
+        assert state(page) == "instructions"
+        page.wait_for_timeout(2500)
+        assert state(page) == "instructions"
+        assert server.store.list_sessions().total == 0
+
+        deadline = time.monotonic() + 15  # start as the empty tail begins (it lasts 1 s at 2x)
+        while not (valid and valid[-1]) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        while valid[-1] and time.monotonic() < deadline:
+            time.sleep(0.02)
+        page.get_by_test_id("start").focus()
+        page.keyboard.press("Enter")
+        wait_state(page, "recording", 5)
+        expect(page.get_by_test_id("rec-person")).to_have_attribute("data-person", "present", timeout=5_000)
+        wait_state(page, "summary", 25)
+        t_summary = time.monotonic()
+        assert page.evaluate("window.kiosk.stopReason") == "walked past"
+        check_summary(page, cadence)
+        ended = server.store.get_session(page.evaluate("window.kiosk.sessionId")).ended_at
+        assert ended is not None
+        n = max(i for i, t in enumerate(arrived) if t <= ended)
+        first_empty = n
+        while first_empty > 0 and not valid[first_empty - 1]:
+            first_empty -= 1
+        assert not valid[first_empty], "the recording did not end on the empty tail"
+        stop_latency = ended - arrived[first_empty]
+        page.screenshot(path=str(artifact("kiosk-summary-device.png")))
+
+        # left alone, the summary clears itself after ?reset=3 s
+        wait_state(page, "instructions", 6)
+        waited = time.monotonic() - t_summary
+        assert 2.0 < waited < 5.0, waited
+        assert page.evaluate("window.kiosk.summary") is None
+        assert page.locator("#screen-summary canvas").count() == 0
+        expect(page.get_by_test_id("consent")).not_to_be_checked()
+        assert not page_errors(guard)
+        print(f"\nkiosk (device key): stopped {stop_latency:.2f} s after the person left the view "
+              f"(rule: {1 / SPEED:.1f} s of nobody at {SPEED}x); reset itself {waited:.1f} s after the "
+              "summary")
+
+
+def test_a_table_that_is_not_validated_is_said_and_too_few_steps_are_said_plainly(
+        browser: Any, serve: Any, tmp_path: Path) -> None:
+    walk, _ = walk_recording()
+    table = json.loads((ROOT / "calibrations" / "soma_gemx.json").read_text(encoding="utf-8"))
+    table.update(id="soma_gemx_unvalidated", status="uncalibrated")
+    path = tmp_path / "soma_gemx_unvalidated.json"
+    path.write_text(json.dumps(table), encoding="utf-8")
+    source = replay(walk, speed=SPEED, loop=True, table=str(path))
+    with serve(source, no_auth=True, table=str(path)) as server, \
+            guarded_page(browser, "kiosk-unvalidated") as (page, guard):
+        page.goto(f"{server.base}/kiosk?countdown=0&fullscreen=1")
+        page.wait_for_function("window.kiosk && window.kiosk.ready", timeout=10_000)
+        banner = page.get_by_test_id("not-validated")
+        expect(banner).to_be_visible(timeout=10_000)
+        expect(banner).to_contain_text("NOT VALIDATED")
+
+        # ?fullscreen=1 goes full screen at the first touch (browsers need a gesture); the button leaves it
+        fullscreen = page.get_by_test_id("fullscreen")
+        page.get_by_test_id("screen-instructions").click(position={"x": 5, "y": 5})
+        page.wait_for_function("document.fullscreenElement !== null", timeout=3_000)
+        expect(fullscreen).to_have_text("Leave full screen")
+        fullscreen.click()
+        page.wait_for_function("document.fullscreenElement === null", timeout=3_000)
+        expect(fullscreen).to_have_text("Full screen")
+
+        # Escape while recording cancels: the session is stopped and nothing of it is shown
+        page.get_by_test_id("consent").check()
+        page.keyboard.press("Enter")
+        wait_state(page, "recording", 5)
+        page.wait_for_function(f"window.kiosk.sessionId && {ELAPSED} > 0.3", timeout=5_000)
+        cancelled = page.evaluate("window.kiosk.sessionId")
+        page.keyboard.press("Escape")
+        assert state(page) == "instructions"
+        assert page.evaluate("window.kiosk.sessionId") is None
+        deadline = time.monotonic() + 5
+        while server.store.get_session(cancelled).state.value == "recording" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert server.store.get_session(cancelled).state.value == "stopped"
+
+        # stopped by hand after a moment: too few steps for gait, said in words, no empty plots
+        page.get_by_test_id("consent").check()
+        page.get_by_test_id("start").click()
+        wait_state(page, "recording", 5)
+        expect(page.locator("#trace-trust")).to_have_text("not validated")
+        expect(page.get_by_test_id("rec-person")).to_have_attribute("data-person", "present", timeout=5_000)
+        page.get_by_test_id("stop").click()
+        wait_state(page, "summary", 10)
+        assert page.evaluate("window.kiosk.stopReason") == "button"
+        none = page.get_by_test_id("sum-none")
+        expect(none).to_contain_text("Not enough steps were seen; please walk past again")
+        assert page.get_by_test_id("sum-body").is_hidden()
+        assert page.locator("#screen-summary canvas").count() == 0
+        expect(page.get_by_test_id("sum-warning")).to_contain_text("NOT VALIDATED")
+        expect(page.get_by_test_id("sum-meta")).to_contain_text("Stop button")
+        page.screenshot(path=str(artifact("kiosk-too-few-steps.png")))
+        page.get_by_test_id("walk-again").click()  # the same person again: consent stays ticked
+        assert state(page) == "instructions"
+        expect(page.get_by_test_id("consent")).to_be_checked()
+        assert page.evaluate("window.kiosk.summary") is None
+        assert not page_errors(guard)
