@@ -6,8 +6,9 @@ Runs ``python -m service`` (no-auth, loopback) on a replay of the squat example 
 own source costs almost nothing) and Chromium with the bundled walking clip as its camera, then:
 
 - **server camera** (``/live``, the replay): time from navigation start to the first rendered
-  angle (``performance.now()`` at that render; median of ``--loads`` fresh page loads) and the
-  frames rendered per second;
+  angle (``performance.now()`` at that render; median of ``--loads`` page loads, the first one
+  cold) and the frames rendered per second; then the same with a 60 frames/s replay (is the
+  page 60 Hz capable?);
 - **webcam, pose in the browser** (``/live?source=webcam``: MediaPipe Pose full, WASM CPU, in
   the page; landmarks over ``/ws/ingest``): MediaPipe frames/s in the page, frames rendered/s,
   the page's own capture-to-render delay (median of the last 120 frames; both ends on the page's
@@ -37,6 +38,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -64,10 +67,28 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_server(port: int, data: Path) -> subprocess.Popen[bytes]:
+def squats_60hz(path: Path) -> Path:
+    """The squat example's motion at 60 frames/s (a 60 Hz stream for the chart's redraw rate)."""
+    from core.recording import Recording, save_recording
+    from core.synthetic import pose_from_angles, squat_angles
+    from core.tables import load_table
+
+    table = load_table("soma_gemx")
+    segments = tuple(table.skeleton.roles.values())
+    t = np.arange(600) / 60.0
+    R = pose_from_angles(table, squat_angles(t, reps=3, duration_s=10.0), segments=segments)
+    rest = np.broadcast_to(np.eye(3), (len(segments), 3, 3)).copy()
+    save_recording(path, Recording(R=R, t=t, segments=segments, root=np.tile([0.0, -0.9, 3.0], (600, 1)),
+                                   rest=rest, body_model="SOMA", source="synthetic: 60 Hz squats (bench)"))
+    return path
+
+
+def start_server(port: int, data: Path, recording: Path = SQUAT,
+                 instance: str = "a") -> subprocess.Popen[bytes]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service", "--source", f"replay:{SQUAT}", "--table", "soma_gemx", "--no-auth",
-         "--port", str(port), "--data-dir", str(data), "--instance", f"bench-browser-{os.getpid()}",
+        [sys.executable, "-m", "service", "--source", f"replay:{recording}", "--table", "soma_gemx",
+         "--no-auth", "--port", str(port), "--data-dir", str(data),
+         "--instance", f"bench-browser-{os.getpid()}-{instance}",
          "--log-level", "warning"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
@@ -136,6 +157,16 @@ def main() -> None:
             page.close()
             rows = [measure_path(browser, base, path, server.pid, args.seconds, idle)
                     for path in ("webcam", "jpeg")]
+            server.send_signal(signal.SIGTERM)
+            server.wait(30)
+            port60 = free_port()
+            server = start_server(port60, tmp / "data60", squats_60hz(tmp / "squats60.npz"), "b")
+            page = browser.new_page(viewport={"width": 1280, "height": 720})
+            first_angle(page, f"http://127.0.0.1:{port60}/live?exercise=squat")
+            page.wait_for_timeout(2000)
+            n0, t0 = page.evaluate("window.live.diag.framesRendered"), time.monotonic()
+            page.wait_for_timeout(5000)
+            fps60 = (page.evaluate("window.live.diag.framesRendered") - n0) / (time.monotonic() - t0)
             browser.close()
     finally:
         server.send_signal(signal.SIGTERM)
@@ -144,6 +175,7 @@ def main() -> None:
     print(f"server camera (/live, replay at 30 fps): first angle {statistics.median(loads):.0f} ms after "
           f"navigation (median of {len(loads)}: {', '.join(f'{x:.0f}' for x in loads)}), "
           f"{fps:.1f} frames rendered/s")
+    print(f"server stream at 60 frames/s: {fps60:.1f} frames rendered/s (numbers and chart)")
     print("| path | first angle after load | pose in page | rendered | capture->render p50 "
           "| server CPU per patient | sent |")
     print("|---|---|---|---|---|---|---|")

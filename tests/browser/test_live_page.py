@@ -42,9 +42,10 @@ def test_the_live_page_shows_changing_numbers_and_a_growing_chart(browser: Any, 
         assert points_before
         assert any(v not in ("—", "") for v in second), second
         assert first != second, "the numbers did not change"
-        n1 = page.evaluate("window.live.diag.framesRendered")
+        n1, points1 = page.evaluate("[window.live.diag.framesRendered, window.live.diag.chartPoints]")
         page.wait_for_timeout(1000)
-        assert page.evaluate("window.live.diag.framesRendered") > n1
+        n2, points2 = page.evaluate("[window.live.diag.framesRendered, window.live.diag.chartPoints]")
+        assert n2 > n1 and points2 >= points1 + 15, (points1, points2)  # 30 frames/s into a 10 s window
         assert page.is_hidden("[data-testid=warning]")  # soma_gemx is published: no warning
         page.screenshot(path=str(artifact("live.png")))
         print(page.evaluate("JSON.stringify(window.live.diag)"))
@@ -239,3 +240,22 @@ def test_the_server_camera_preview_shows_the_image_with_the_skeleton(browser: An
         assert "not validated" in page.inner_text("[data-testid=card-knee_angle_r]").lower()
         page.screenshot(path=str(artifact("live-preview.png")))
     assert drawn > 200, "no skeleton was drawn over the preview"
+
+
+def test_nobody_in_view_blanks_the_numbers_and_says_so(browser: Any, serve: Any) -> None:
+    walk = ROOT / "examples" / "walk_soma.npz"  # ends with 2 s of nobody in view, then loops
+    with serve(replay(walk, speed=2.0), no_auth=True) as server, \
+            guarded_page(browser, "live-nobody") as (page, _):
+        page.goto(f"{server.base}/live?exercise=gait")
+        page.wait_for_function("window.live.latest && window.live.latest.valid", timeout=15000)
+        page.wait_for_function("window.live.latest && !window.live.latest.valid", timeout=20000)
+        page.wait_for_timeout(200)
+        banner = page.inner_text("[data-testid=banner]")
+        values = values_of(page)
+        page.screenshot(path=str(artifact("live-nobody.png")))
+        page.wait_for_function("window.live.latest.valid", timeout=20000)  # they walk in again
+        page.wait_for_timeout(200)
+        again = values_of(page)
+    assert "No person in view" in banner
+    assert values and all(v == "—" for v in values), values
+    assert any(v != "—" for v in again)

@@ -31,7 +31,7 @@ const state = {
   streamState: "idle",
   statusText: "",
   reps: { base: null, count: 0, lastRom: null, window: null },
-  diag: { loadToFirstAngleMs: null, renderFps: 0, e2eMs: null, e2eP50Ms: null, framesRendered: 0,
+  diag: { chartPoints: 0, loadToFirstAngleMs: null, renderFps: 0, e2eMs: null, e2eP50Ms: null, framesRendered: 0,
     missed: 0, poseFps: null, sentMessages: 0, sentBytes: 0, imageBytesSent: 0, path: "" },
 };
 window.live = state;
@@ -226,7 +226,7 @@ function render() {
   $("rep-rom").textContent = state.reps.lastRom
     ? `Last repetition: ${state.reps.lastRom.map((x) => `${x.side || x.label} ${fmt(x.rom)}°`).join(", ")} range of motion`
     : "Last repetition: —";
-  if (chart && chart.draw()) { /* drawn */ }
+  if (chart && chart.draw()) state.diag.chartPoints = chart.points;
   if (state.source === "server" || state.source.startsWith("stream:")) {
     const kp = state.hello?.keypoints;
     if (kp && f.kp && person) drawSkeleton($("overlay"), f.kp, kp.image_size);
