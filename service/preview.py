@@ -50,7 +50,7 @@ import cv2
 import numpy as np
 
 from service.frames import ImageFrame
-from service.ring_buffer import _alive, _Shm, _shm_unlink, ring_name
+from service.ring_buffer import _alive, _Shm, _shm_unlink, remove_stale_segment, ring_name
 
 __all__ = [
     "DEFAULT_CAPACITY",
@@ -221,25 +221,8 @@ class PreviewSlot(_Handle):
 
 
 def _remove_stale(name: str) -> None:
-    """Unlink the segment ``name`` unless the owner recorded in it is alive."""
-    try:
-        shm = _Shm(name)
-    except FileNotFoundError:
-        return
-    except ValueError:  # empty: its creator died before sizing it
-        _shm_unlink(name)
-        return
-    owner = 0
-    if shm.size >= _HEADER_BYTES:
-        head = shm.buf[:_HEADER_BYTES].cast("q")
-        if head[_H_MAGIC] == _MAGIC:
-            owner = head[_H_OWNER]
-        head.release()
-    shm.close()
-    if owner != os.getpid() and _alive(owner):
-        raise FileExistsError(f"preview slot {name!r} belongs to a running owner (pid {owner}): "
-                              f"use another instance name, or stop that process")
-    _shm_unlink(name)
+    remove_stale_segment(name, what="preview slot", magic=_MAGIC, header_bytes=_HEADER_BYTES,
+                         magic_word=_H_MAGIC, owner_word=_H_OWNER)
 
 
 class PreviewWriter(_Handle):

@@ -412,7 +412,14 @@ class RotationRing(_Handle):
 
 
 def _remove_stale(name: str) -> None:
-    """Unlink the segment ``name`` unless the owner recorded in it is alive."""
+    remove_stale_segment(name, what="rotation ring", magic=_MAGIC, header_bytes=_HEADER_BYTES,
+                         magic_word=_H_MAGIC, owner_word=_H_OWNER)
+
+
+def remove_stale_segment(name: str, *, what: str, magic: int, header_bytes: int, magic_word: int,
+                         owner_word: int) -> None:
+    """Unlink the shared-memory segment ``name`` unless the owner recorded in its header (int64
+    word ``owner_word``, valid when word ``magic_word`` holds ``magic``) is alive."""
     try:
         shm = _Shm(name)
     except FileNotFoundError:
@@ -421,14 +428,14 @@ def _remove_stale(name: str) -> None:
         _shm_unlink(name)
         return
     owner = 0
-    if shm.size >= _HEADER_BYTES:
-        head = shm.buf[:_HEADER_BYTES].cast("q")
-        if head[_H_MAGIC] == _MAGIC:
-            owner = head[_H_OWNER]
+    if shm.size >= header_bytes:
+        head = shm.buf[:header_bytes].cast("q")
+        if head[magic_word] == magic:
+            owner = head[owner_word]
         head.release()
     shm.close()
     if owner != os.getpid() and _alive(owner):
-        raise FileExistsError(f"rotation ring {name!r} belongs to a running owner (pid {owner}): "
+        raise FileExistsError(f"{what} {name!r} belongs to a running owner (pid {owner}): "
                               f"use another instance name, or stop that process")
     _shm_unlink(name)
 
