@@ -15,6 +15,8 @@ import contextlib
 import itertools
 import os
 import tempfile
+import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -32,7 +34,9 @@ from tests.browser.chromium import (
     DEMO_CLIP,
     LOOPBACK_FLAGS,
     chromium_executable,
+    chromium_pids,
     fake_camera_flags,
+    outside_sockets,
     y4m_from_video,
 )
 from tests.service.serving import free_port, running
@@ -54,6 +58,44 @@ def _require_browser() -> str:
     except ImportError:
         pytest.fail("playwright is not installed: run scripts/setup")
     return path
+
+
+class SocketWatch:
+    """Samples, every 0.2 s, the peers of every Chromium process's sockets (``/proc``) and keeps
+    those that are not loopback: a connection or DNS query that left the machine."""
+
+    def __init__(self) -> None:
+        self.seen: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="chromium-socket-watch", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.2):
+            for peer in sorted(outside_sockets(chromium_pids())):
+                if peer not in self.seen:
+                    self.seen.append(peer)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+
+
+@pytest.fixture(scope="session")
+def socket_watch() -> Iterator[SocketWatch]:
+    watch = SocketWatch()
+    yield watch
+    watch.close()
+
+
+@pytest.fixture(autouse=True)
+def stays_on_loopback(socket_watch: SocketWatch) -> Iterator[None]:
+    """Every browser test fails if Chromium held a socket to anything but loopback meanwhile."""
+    before = len(socket_watch.seen)
+    yield
+    time.sleep(0.25)  # one more sample
+    new = socket_watch.seen[before:]
+    assert not new, f"Chromium connected beyond loopback: {new}"
 
 
 @pytest.fixture(scope="session")

@@ -116,12 +116,12 @@ def squats_recording(path: Path, *, reps: int, lead_s: float = 6.0, squats_s: fl
 
 def test_the_repetition_counter_reaches_the_number_of_squats(browser: Any, serve: Any,
                                                              tmp_path: Path) -> None:
-    rec = squats_recording(tmp_path / "squats5.npz", reps=5)
+    rec = squats_recording(tmp_path / "squats5.npz", reps=5, lead_s=12.0)  # 6 s to join at 2x
     with serve(replay(rec, speed=2.0, loop=False), no_auth=True) as server, \
             guarded_page(browser, "live-reps") as (page, _):
         page.goto(f"{server.base}/live?exercise=squat")
         page.wait_for_function("window.live.latest !== null", timeout=15000)
-        assert page.evaluate("window.live.latest.t") < 5.0, "the page joined after the squats began"
+        assert page.evaluate("window.live.latest.t") < 11.0, "the page joined after the squats began"
         page.wait_for_function("window.live.streamState === 'stalled'", timeout=30000)  # the replay ended
         reps = page.inner_text("[data-testid=reps]")
         rom = page.inner_text("[data-testid=rep-rom]")
