@@ -67,6 +67,10 @@ def test_in_browser_mediapipe_sends_landmarks_only_and_gets_angles_back(camera_b
         diag = page.evaluate("window.live.diag")
         ingest = [s for sid, s in server.runtime.streams.items() if sid != "live"]
         page.screenshot(path=str(artifact("live-webcam.png")))
+        page.select_option("[data-testid=source]", "server")  # switch: the camera is released
+        page.wait_for_function("window.live.streamState === 'live' "
+                               "&& window.live.diag.path.includes('/ws/live')", timeout=15000)
+        assert page.evaluate("document.querySelector('#video').srcObject === null")
     assert ingest and ingest[0].frames_in >= 20, "landmark frames did not reach the server"
     assert [u for u in log.urls if "/ws/ingest" in u] and not [u for u in log.urls if "/ws/camera" in u]
     frames = _decoded(log.sent)

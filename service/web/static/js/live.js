@@ -393,8 +393,13 @@ function drawLocal(results, video) {
 function stopAll() {
   if (sender) sender.stop();
   if (stream) stream.stop();
+  if (pose) pose.close();
+  for (const track of $("video").srcObject?.getTracks() || []) track.stop();
+  $("video").srcObject = null;
+  clearSkeleton($("overlay"));
   sender = null;
   stream = null;
+  pose = null;
   state.hello = null;
   state.latest = null;
   layout();
@@ -403,7 +408,6 @@ function stopAll() {
 /** A patient ends their session: the connection closes, so the server ends and summarises it. */
 function finish() {
   stopAll();
-  for (const track of $("video").srcObject?.getTracks() || []) track.stop();
   $("finish").hidden = true;
   state.streamState = "finished";
   state.statusText = "Session finished and saved. Thank you — you can close this page.";
