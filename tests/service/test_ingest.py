@@ -408,8 +408,10 @@ def test_a_patient_invite_records_its_own_session_from_landmarks(tmp_path: Path)
     """The telerehab path: MediaPipe runs in the patient's browser, only landmarks travel."""
     app, store = make_app(tmp_path / "data")
     try:
+        # created on the clinic's stream (as POST /api/sessions does); recorded from the patient's
         session = store.create_session(subject="P7", exercise="squats", consent={"given": True},
-                                       provenance={"stream": "patient"})
+                                       provenance={"stream": "live", "created_by": "key:abc",
+                                                   "table": {"id": "soma_gemx", "status": "published"}})
         _, token = store.create_invite(session.id, ttl_s=600, scopes=frozenset({InviteScope.INGEST}))
         figure = stick_figure(0.0, knee_flex_r=40.0, hip_flex_r=20.0)
         hello = {"type": "hello", "protocol": 1, "kind": "landmarks"}
@@ -428,6 +430,10 @@ def test_a_patient_invite_records_its_own_session_from_landmarks(tmp_path: Path)
     finally:
         store.close()
     assert stored.n_frames == 90 and stored.channels[0] == "pelvis_tilt"
+    # the provenance is the recorded stream's: the browser's MediaPipe table, not the clinic's
+    assert stored.provenance["table"]["id"] == "mediapipe_landmarks"
+    assert stored.provenance["table"]["status"] == "geometric"
+    assert stored.provenance["stream"] != "live" and stored.provenance["created_by"] == "key:abc"
     assert summary is not None
     knee = next(c for c in summary.data["channels"] if c["name"] == "knee_angle_r")
     assert knee["mean_deg"] == pytest.approx(40.0, abs=1.0)
