@@ -49,7 +49,8 @@ def _require_browser() -> str:
     path = chromium_executable()
     if path is None:
         message = ("Chromium is not installed (expected /usr/bin/chromium, Debian package 'chromium'); "
-                   "install it with `apt-get install chromium`, or `JOINTANGLES_INSTALL_BROWSER=1 scripts/setup`")
+                   "install it with `apt-get install chromium`, or "
+                   "`JOINTANGLES_INSTALL_BROWSER=1 scripts/setup`")
         if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
             pytest.fail(message)
         pytest.skip(message)
