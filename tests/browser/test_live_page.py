@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+from urllib.parse import parse_qs, urlsplit
 
 import httpx
 import msgpack
@@ -183,31 +184,47 @@ def _wait_http(port: int, timeout: float = 30.0) -> bool:
     raise AssertionError(f"the server did not listen on port {port}")
 
 
-def test_a_patient_link_records_their_own_session_from_their_webcam(camera_browser: Any, serve: Any) -> None:
+def test_a_patient_link_records_their_own_session_from_their_webcam(browser: Any, camera_browser: Any,
+                                                                     serve: Any) -> None:
     with serve(replay(SQUAT)) as server:  # keys required
         _, clinician = server.store.create_api_key(name="physio", role=Role.CLINICIAN)
-        http = httpx.Client(base_url=server.base, headers={"Authorization": f"Bearer {clinician}"})
-        session = http.post("/api/sessions", json={"subject": "P-home", "exercise": "squats",
-                                                   "consent": {"given": True, "by": "physio"}}).json()
-        invite = http.post(f"/api/sessions/{session['id']}/invites", json={"ttl_s": 600}).json()
+        with guarded_page(browser, "live-make-link") as (page, _):  # the clinician makes the link
+            page.goto(f"{server.base}/live?exercise=squat&targets=knee_angle:70-100")
+            page.fill("#key-input", clinician)
+            page.click("#key-dialog button")
+            page.get_by_test_id("invite-button").click()
+            page.get_by_test_id("invite-subject").fill("P-home")
+            page.get_by_test_id("invite-by").fill("physio A")
+            page.get_by_test_id("invite-create").click()
+            assert page.inner_text("#invite-error") == ""  # consent is required first (the form says so)
+            assert page.input_value("[data-testid=invite-link]") == ""
+            page.get_by_test_id("invite-consent").check()
+            page.get_by_test_id("invite-create").click()
+            page.wait_for_function("document.querySelector('[data-testid=invite-link]').value !== ''")
+            link = page.input_value("[data-testid=invite-link]")
+        assert link.startswith(f"{server.base}/live?session=") and "targets=knee_angle%3A70-100" in link
+        session_id = parse_qs(urlsplit(link).query)["session"][0]
         with guarded_page(camera_browser, "live-patient", permissions=["camera"]) as (page, _):
             log = SocketLog()
             log.attach(page)
-            page.goto(f"{server.base}/live?session={session['id']}&invite={invite['token']}")
+            page.goto(link)
             page.wait_for_function(ANSWERED, timeout=60000)
             assert not page.is_visible("#key-dialog")  # the link is all a patient needs
-            assert page.is_disabled("[data-testid=source]")
+            assert page.is_disabled("[data-testid=source]") and page.is_hidden("[data-testid=invite-button]")
+            assert "70–100" in page.inner_text("[data-testid=band-knee_angle_r]")  # the clinician's band
             page.get_by_test_id("finish").click()
             page.wait_for_function("window.live.streamState === 'finished'")
+        http = httpx.Client(base_url=server.base, headers={"Authorization": f"Bearer {clinician}"})
         deadline = time.monotonic() + 10
-        while (done := http.get(f"/api/sessions/{session['id']}").json())["state"] == "recording":
+        while (done := http.get(f"/api/sessions/{session_id}").json())["state"] == "recording":
             assert time.monotonic() < deadline, "the session did not end when the patient finished"
             time.sleep(0.2)
-        summary = http.get(f"/api/sessions/{session['id']}/summary")
+        summary = http.get(f"/api/sessions/{session_id}/summary")
         http.close()
     assert all("invite=" in u and "ticket=" not in u for u in log.urls if "/ws/" in u)
+    assert done["subject"] == "P-home" and done["consent"]["by"] == "physio A"
     assert done["state"] == "stopped" and done["n_frames"] >= 20
-    assert done["provenance"]["table"]["id"] == "mediapipe_landmarks"
+    assert done["provenance"]["table"]["id"] == "mediapipe_landmarks"  # the patient's stream
     assert summary.status_code == 200
 
 

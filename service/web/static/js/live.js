@@ -405,6 +405,39 @@ function stopAll() {
   layout();
 }
 
+/** A clinician makes a patient's link: a session, an invite for it, this page's exercise and bands. */
+function inviteDialog() {
+  const dialog = $("invite-dialog");
+  $("invite-button").hidden = false;
+  $("invite-button").onclick = () => {
+    $("invite-result").hidden = true;
+    $("invite-error").textContent = "";
+    dialog.showModal();
+    $("invite-subject").focus();
+  };
+  $("invite-cancel").onclick = () => dialog.close();
+  $("invite-copy").onclick = () => navigator.clipboard?.writeText($("invite-link").value);
+  $("invite-form").onsubmit = async (ev) => {
+    ev.preventDefault();
+    try {
+      const session = await api.post("/api/sessions", {
+        subject: $("invite-subject").value.trim(), exercise: EXERCISES[state.exercise].label,
+        consent: { given: $("invite-consent").checked, by: $("invite-by").value.trim(),
+          text: "telerehabilitation session from home (patient link)" } });
+      const inv = await api.post(`/api/sessions/${encodeURIComponent(session.id)}/invites`,
+        { ttl_s: Number($("invite-ttl").value), scopes: ["ingest", "stream"] });
+      const q = new URLSearchParams({ session: session.id, invite: inv.token, exercise: state.exercise });
+      const t = formatTargets(state.targets);
+      if (t) q.set("targets", t);
+      $("invite-link").value = `${location.origin}/live?${q}`;
+      $("invite-result").hidden = false;
+      $("invite-link").select();
+    } catch (err) {
+      $("invite-error").textContent = `The link could not be made: ${err.detail || err.message}`;
+    }
+  };
+}
+
 /** A patient ends their session: the connection closes, so the server ends and summarises it. */
 function finish() {
   stopAll();
@@ -442,7 +475,10 @@ async function main() {
     $("finish").onclick = finish;
   }
   updateUrl();
-  if (!invite) await signIn(api, $("key-dialog"));
+  if (!invite) {
+    const who = await signIn(api, $("key-dialog"));
+    if (who.role === "clinician" || who.role === "admin") inviteDialog();
+  }
   requestAnimationFrame(render);
   await start();
 }
