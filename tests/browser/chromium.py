@@ -91,12 +91,16 @@ def outside_sockets(pids: list[int]) -> set[str]:
     inodes: set[int] = set()
     for pid in pids:
         try:
-            for fd in Path(f"/proc/{pid}/fd").iterdir():
-                target = os.readlink(fd)
-                if target.startswith("socket:["):
-                    inodes.add(int(target[8:-1]))
-        except OSError:
+            fds = list(Path(f"/proc/{pid}/fd").iterdir())
+        except OSError:  # the process ended
             continue
+        for fd in fds:
+            try:
+                target = os.readlink(fd)
+            except OSError:  # closed meanwhile
+                continue
+            if target.startswith("socket:["):
+                inodes.add(int(target[8:-1]))
     peers: dict[int, str] = {}
     for table in ("tcp", "tcp6", "udp", "udp6"):
         peers.update({i: f"{table} {a}:{p}" for i, (a, p) in _peers(table).items() if not _loopback(a)})
