@@ -25,7 +25,7 @@
 # its integrity hashes; only the installed files are copied into the image below.
 FROM node:20-bookworm-slim AS web
 WORKDIR /web
-COPY service/web/package.json service/web/package-lock.json ./
+COPY service/server/ui/package.json service/server/ui/package-lock.json ./
 RUN npm ci --no-audit --no-fund --loglevel=error && touch node_modules/.installed
 
 FROM python:3.11-slim-bookworm
@@ -52,7 +52,7 @@ COPY examples/squat_soma.npz examples/walk_soma.npz examples/
 # The same install as README and CI: scripts/setup makes /app/.venv with the pinned versions
 # (MediaPipe with --no-deps). Owned by root, so the service cannot change its own code. The wheels
 # bundle their native libraries; the slim base's libc, libstdc++ and zlib are all they need.
-COPY --from=web /web/node_modules service/web/node_modules
+COPY --from=web /web/node_modules service/server/ui/node_modules
 RUN PIP_NO_CACHE_DIR=1 scripts/setup \
     && mkdir /data && chown jointangles:jointangles /data
 

@@ -69,7 +69,7 @@ def free_port() -> int:
 
 def squats_60hz(path: Path) -> Path:
     """The squat example's motion at 60 frames/s (a 60 Hz stream for the chart's redraw rate)."""
-    from core.recording import Recording, save_recording
+    from core.io.recording import Recording, save_recording
     from core.synthetic import pose_from_angles, squat_angles
     from core.tables import load_table
 

@@ -14,9 +14,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from core.synthetic_dataset import make_synthetic_dataset
-from core.trials import load_manifest, load_trials
-from core.validation import evaluate_loso
+from core.calibration.synthetic_dataset import make_synthetic_dataset
+from core.calibration.trials import load_manifest, load_trials
+from core.calibration.validation import evaluate_loso
 
 
 def main() -> None:

@@ -157,9 +157,9 @@ def serve(spec: dict[str, Any]) -> None:
     if spec["kind"] == "service":
         import inspect
 
-        from service.app import create_app
-        from service.settings import Settings
-        from service.worker import WorkerConfig
+        from service.capture.worker import WorkerConfig
+        from service.server.app import create_app
+        from service.server.settings import Settings
 
         data = Path(spec["data_dir"])  # the orchestrator's temporary directory
         kw: dict[str, Any] = {}

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from core.calibration.fitting import FitSettings, align_trial, fit_table
+from core.calibration.synthetic_dataset import make_synthetic_dataset
+from core.calibration.trials import load_trials, reference_at
 from core.extractor import extract_batch
 from core.filters import FilterSpec
-from core.fitting import FitSettings, align_trial, fit_table
-from core.synthetic_dataset import make_synthetic_dataset
-from core.trials import load_trials, reference_at
 
 
 def main() -> None:

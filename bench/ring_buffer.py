@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from service.frames import RotationFrame, StreamInfo
-from service.ring_buffer import RingReader, RingWriter, RotationRing
+from service.shm.ring_buffer import RingReader, RingWriter, RotationRing
 
 
 def make_frame(segments: int, keypoints: int) -> RotationFrame:

@@ -46,16 +46,16 @@ from typing import Any
 
 import numpy as np
 
-from core.recording import Recording
+from core.io.recording import Recording
+from core.rig.landmark_rig import LANDMARKS, SEGMENTS
 from core.synthetic import pose_from_angles, squat_angles, walking_path
 from core.tables import load_table
-from service.broadcast import Broadcaster
-from service.estimators.landmark_rig import LANDMARKS, SEGMENTS
+from service.capture.replay import ReplayProducer
 from service.frames import RotationFrame
-from service.live import LiveFrame, LiveStream, StreamExtractor
-from service.replay import ReplayProducer
-from service.ring_buffer import RingReader, RingWriter, RotationRing
-from service.settings import Settings
+from service.server.broadcast import Broadcaster
+from service.server.live import LiveFrame, LiveStream, StreamExtractor
+from service.server.settings import Settings
+from service.shm.ring_buffer import RingReader, RingWriter, RotationRing
 from service.store import FrameSeries, SessionRecorder, SqliteStore
 
 SOMA_KEYPOINTS = 77
@@ -159,7 +159,7 @@ def run(layout: str, *, frames: int, paced_s: float, rate: float, subscribers: i
             recorder = SessionRecorder(store, sid)
             rec_ = recorder
 
-            def record_frame(frame: LiveFrame) -> None:  # what service/sessions.py attaches
+            def record_frame(frame: LiveFrame) -> None:  # what service/server/sessions/routes.py attaches
                 rec_.record(frame.rotation, frame.raw, frame.filtered)
 
             listener = Timed(record_frame)

@@ -21,8 +21,8 @@ import os
 import platform
 import time
 
-from service.supervisor import WorkerState, WorkerSupervisor
-from service.worker import WorkerConfig
+from service.capture.supervisor import WorkerState, WorkerSupervisor
+from service.capture.worker import WorkerConfig
 
 
 def run(pace: bool, seconds: float) -> dict[str, object]:

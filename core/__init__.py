@@ -4,20 +4,22 @@ The method of Kardolus et al.: per joint, ``R_motion = R_parent^T R_child R_rest
 swing-twist about three table axes, ``theta = s (w . c) + delta``, a causal 6 Hz low-pass; the
 pelvis without its heading, its rotation from the direction of travel. Conventions are stated
 once in ``core.rotations`` and docs/conventions.md. Nothing here touches a camera, a socket or
-a clock. Files are read or written only by the formats (``core.tables``, ``core.recording``,
-``core.motfile``), the calibration toolkit's inputs and outputs (``core.trials``,
-``core.synthetic_dataset``, ``core.fitting.write_table``) and the command lines.
+a clock. Files are read or written only by the formats (``core.tables``, ``core.io.recording``,
+``core.io.motfile``), the calibration toolkit's inputs and outputs (``core.calibration.trials``,
+``core.calibration.synthetic_dataset``, ``core.calibration.fitting.write_table``) and the command lines.
 
-Calibration (paper sections 2.3-2.4) is imported explicitly: ``core.trials``, ``core.fitting``,
-``core.validation``, ``python -m core.calibrate``.
+Calibration (paper sections 2.3-2.4) is imported explicitly:
+``core.calibration.trials``, ``core.calibration.fitting``,
+``core.calibration.validation``, ``python -m core.calibrate``.
 """
 
+from core.analysis.repetitions import RepetitionCounter, RepetitionSpec, RepEvent, count_repetitions
+from core.analysis.summary import Summary, summarise
 from core.extractor import AngleExtractor, AngleFrame, AngleSeries, extract_batch, joint_components
 from core.filters import FilterInfo, FilterSpec, filter_series, make_filter
-from core.motfile import MotionTable, read_mot, write_csv, write_mot
+from core.io.motfile import MotionTable, read_mot, write_csv, write_mot
+from core.io.recording import Recording, RecordingError, load_recording, save_recording
 from core.pelvis import PelvisSpec
-from core.recording import Recording, RecordingError, load_recording, save_recording
-from core.repetitions import RepetitionCounter, RepetitionSpec, RepEvent, count_repetitions
 from core.rotations import (
     AxisDecomposition,
     check_rotation_matrices,
@@ -27,7 +29,6 @@ from core.rotations import (
     quaternion_from_matrix,
     swing_twist,
 )
-from core.summary import Summary, summarise
 from core.tables import Channel, SchemaError, Skeleton, Table, load_skeleton, load_table
 
 __all__ = [

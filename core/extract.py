@@ -17,9 +17,9 @@ import numpy as np
 
 from core.extractor import AngleSeries, extract_batch
 from core.filters import FilterSpec
-from core.motfile import write_angles
+from core.io.motfile import write_angles
+from core.io.recording import Recording, RecordingError, load_recording
 from core.pelvis import PelvisSpec
-from core.recording import Recording, RecordingError, load_recording
 from core.tables import SchemaError, Table, load_table
 
 
@@ -33,7 +33,7 @@ def _vector(text: str) -> tuple[float, float, float]:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m core.extract", description=__doc__.splitlines()[0])
-    p.add_argument("recording", type=Path, help="rotation recording (.npz, see core/recording.py)")
+    p.add_argument("recording", type=Path, help="rotation recording (.npz, see core/io/recording.py)")
     p.add_argument("--table", help="shipped table id (e.g. soma_gemx) or a .json path "
                    "(default: the recording's own 'table' key)")
     p.add_argument("--out", type=Path, required=True, help="output file: .mot (OpenSim) or .csv")

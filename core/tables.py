@@ -8,8 +8,8 @@ offset and per-side signs (paper, Appendix A). Both formats are documented in
 ``calibrations/README.md``. Loading validates everything and raises ``SchemaError`` naming the
 file and field; nothing here computes angles.
 
-Besides the command lines, only the file formats (this module, ``core.recording``,
-``core.motfile``) and the calibration toolkit's inputs and outputs read or write files.
+Besides the command lines, only the file formats (this module, ``core.io.recording``,
+``core.io.motfile``) and the calibration toolkit's inputs and outputs read or write files.
 """
 
 from __future__ import annotations

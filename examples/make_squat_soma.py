@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.recording import Recording, save_recording
+from core.io.recording import Recording, save_recording
 from core.rotations import matrix_from_rotvec
 from core.synthetic import pose_from_angles, squat_angles
 from core.tables import load_table

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.recording import Recording, save_recording
+from core.io.recording import Recording, save_recording
 from core.rotations import matrix_from_rotvec
 from core.synthetic import pose_from_angles, walking_angles, walking_path
 from core.tables import load_table

@@ -8,7 +8,7 @@
 
 ``serve`` (the default) runs the web service under uvicorn with the built-in default: the local
 camera if one opens, else the bundled demo clip on a loop, through MediaPipe; settings come
-from flags and ``JOINTANGLES_*`` variables (service/settings.py). ``keys`` manages API keys
+from flags and ``JOINTANGLES_*`` variables (service/server/settings.py). ``keys`` manages API keys
 in the data directory's store. ``run`` starts the supervised capture/inference worker
 (default: the bundled walking clip, looping, through MediaPipe on the CPU) and prints live
 angles and worker health once a second, without the web service.
@@ -28,14 +28,12 @@ from pathlib import Path
 
 from core.extract import summary
 from core.filters import FilterSpec
-from core.motfile import write_angles
-from core.recording import RecordingError, save_recording
+from core.io.motfile import write_angles
+from core.io.recording import RecordingError, save_recording
 from core.tables import SchemaError
-from service.estimators import DEFAULT_ESTIMATOR, EstimatorError, create_estimator
-from service.settings import Settings, SettingsError, add_arguments, settings_from
-
-DEMO_CLIP = Path(__file__).resolve().parent / "assets" / "demo_walk.mp4"
-
+from service.assets import DEMO_CLIP
+from service.capture.estimators import DEFAULT_ESTIMATOR, EstimatorError, create_estimator
+from service.server.settings import Settings, SettingsError, add_arguments, settings_from
 
 COMMANDS = ("serve", "keys", "run", "process")
 
@@ -76,7 +74,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _process(args: argparse.Namespace) -> None:
-    from service.process import process_file  # keeps `--help` fast
+    from service.cli.process import process_file  # keeps `--help` fast
 
     if args.out.suffix.lower() not in (".mot", ".sto", ".csv"):
         raise ValueError(f"--out: expected a .mot or .csv file name, got {args.out.name!r}")
@@ -99,8 +97,8 @@ def _process(args: argparse.Namespace) -> None:
 
 
 def _run(args: argparse.Namespace) -> None:
-    from service.console import run_console
-    from service.worker import WorkerConfig
+    from service.capture.worker import WorkerConfig
+    from service.cli.console import run_console
 
     config = WorkerConfig(source=args.source, estimator=args.estimator, loop=not args.no_loop,
                           table=args.table)
@@ -127,9 +125,9 @@ def _source(settings: Settings) -> str:
 def _serve(args: argparse.Namespace) -> None:
     import uvicorn
 
-    from service.app import create_app
+    from service.capture.worker import WorkerConfig
+    from service.server.app import create_app
     from service.store import SqliteStore
-    from service.worker import WorkerConfig
 
     settings = settings_from(args)
     if args.check_config:

@@ -1,11 +1,11 @@
-"""A stored session as a ``core.recording.Recording``, to extract its angles again later
+"""A stored session as a ``core.io.recording.Recording``, to extract its angles again later
 (e.g. with a better calibration table: ``core.extractor.extract_batch``)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from core.recording import Recording
+from core.io.recording import Recording
 from service.store.base import Store
 
 __all__ = ["series_as_recording"]

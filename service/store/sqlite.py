@@ -40,7 +40,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any, Literal, Self
 
 from service.frames import StreamInfo
-from service.store import auth
+from service.store import credentials
 from service.store.base import (
     ApiKey,
     AuditEntry,
@@ -295,7 +295,7 @@ class SqliteStore:
             if row is None:
                 raise NotFoundError(f"no session {session_id!r}")
             conn.execute("DELETE FROM sessions WHERE id = ?", (session_id,))
-            auth.insert_audit(conn, self._clock(), actor, "delete", session_id, row["subject"],
+            credentials.insert_audit(conn, self._clock(), actor, "delete", session_id, row["subject"],
                               {"n_frames": row["n_frames"]})
 
     # -- frames -----------------------------------------------------------------------------
@@ -381,46 +381,46 @@ class SqliteStore:
                                        "WHERE session_id = ?", (session_id,)).fetchone()
         return None if row is None else Summary(session_id, row[0], loads_object(row[1]), row[2])
 
-    # -- API keys, invites, audit log (SQL in service.store.auth) ---------------------------
+    # -- API keys, invites, audit log (SQL in service.store.credentials) ---------------------------
 
     def create_api_key(self, *, name: str, role: Role) -> tuple[ApiKey, str]:
         """A new key: its record and the plaintext, which is shown only this once."""
         name = check_text("name", name, max_len=100, required=True)
         if not isinstance(role, Role):
             raise ValueError(f"role: expected a Role ({', '.join(r.value for r in Role)}), got {role!r}")
-        secret = new_secret(auth.KEY_PREFIX, self._kdf)
+        secret = new_secret(credentials.KEY_PREFIX, self._kdf)
         with self._tx("IMMEDIATE") as conn:
-            return auth.insert_api_key(conn, secret, name, role, self._clock()), secret.token
+            return credentials.insert_api_key(conn, secret, name, role, self._clock()), secret.token
 
     def list_api_keys(self) -> list[ApiKey]:
         with _translated(self.path):
-            return auth.list_api_keys(self._conn())
+            return credentials.list_api_keys(self._conn())
 
     def revoke_api_key(self, key_id: str) -> ApiKey:
         with self._tx("IMMEDIATE") as conn:
-            return auth.revoke_api_key(conn, key_id, self._clock())
+            return credentials.revoke_api_key(conn, key_id, self._clock())
 
     def verify_api_key(self, key: str) -> ApiKey | None:
         """The active key's record, or None (unknown, malformed or revoked). ~40 ms (scrypt)."""
         with _translated(self.path):
-            return auth.verify_api_key(self._conn(), key)
+            return credentials.verify_api_key(self._conn(), key)
 
     def create_invite(self, session_id: str, *, ttl_s: float,
                       scopes: frozenset[InviteScope]) -> tuple[Invite, str]:
         """An invite for a CREATED or RECORDING session, valid ``ttl_s`` seconds (at most 7 days)."""
-        if not (isinstance(ttl_s, int | float) and 0 < ttl_s <= auth.MAX_INVITE_TTL_S):
-            raise ValueError(f"ttl_s: expected seconds in (0, {auth.MAX_INVITE_TTL_S}], got {ttl_s!r}")
+        if not (isinstance(ttl_s, int | float) and 0 < ttl_s <= credentials.MAX_INVITE_TTL_S):
+            raise ValueError(f"ttl_s: expected seconds in (0, {credentials.MAX_INVITE_TTL_S}], got {ttl_s!r}")
         if not scopes or not all(isinstance(s, InviteScope) for s in scopes):
             raise ValueError(f"scopes: expected a non-empty set of InviteScope, got {scopes!r}")
-        secret = new_secret(auth.INVITE_PREFIX, self._kdf)
+        secret = new_secret(credentials.INVITE_PREFIX, self._kdf)
         with self._tx("IMMEDIATE") as conn:
-            invite = auth.insert_invite(conn, secret, session_id, float(ttl_s), frozenset(scopes),
+            invite = credentials.insert_invite(conn, secret, session_id, float(ttl_s), frozenset(scopes),
                                         self._clock())
         return invite, secret.token
 
     def verify_invite(self, token: str, *, scope: InviteScope | None = None) -> Invite | None:
         with _translated(self.path):
-            return auth.verify_invite(self._conn(), token, scope, self._clock())
+            return credentials.verify_invite(self._conn(), token, scope, self._clock())
 
     def consume_invite(self, token: str, *, scope: InviteScope | None = None) -> Invite | None:
         invite = self.verify_invite(token, scope=scope)  # the slow hash outside the write lock
@@ -428,16 +428,16 @@ class SqliteStore:
             return None
         now = self._clock()
         with self._tx("IMMEDIATE") as conn:
-            return auth.consume_invite(conn, invite, now)
+            return credentials.consume_invite(conn, invite, now)
 
     def revoke_invite(self, invite_id: str) -> None:
         with self._tx("IMMEDIATE") as conn:
-            auth.revoke_invite(conn, invite_id, self._clock())
+            credentials.revoke_invite(conn, invite_id, self._clock())
 
     def audit(self, *, actor: str, action: str, session_id: str | None = None,
               subject: str | None = None, detail: Mapping[str, Any] | None = None) -> AuditEntry:
         with self._tx("IMMEDIATE") as conn:
-            return auth.insert_audit(conn, self._clock(), actor, action, session_id, subject, detail)
+            return credentials.insert_audit(conn, self._clock(), actor, action, session_id, subject, detail)
 
     def list_audit(self, *, actor: str | None = None, action: str | None = None,
                    session_id: str | None = None, subject: str | None = None,
@@ -446,7 +446,7 @@ class SqliteStore:
         where, args = _where({"actor = ?": actor, "action = ?": action, "session_id = ?": session_id,
                               "subject = ?": subject})
         with self._tx("DEFERRED") as conn:
-            return auth.list_audit(conn, where, args, limit, offset)
+            return credentials.list_audit(conn, where, args, limit, offset)
 
     def erase_subject(self, subject: str, *, actor: str) -> ErasureReport:
         """Delete all of ``subject``'s sessions (series, summaries, invites go with them) and log
@@ -458,7 +458,7 @@ class SqliteStore:
             ids = tuple(r["id"] for r in rows)
             n_frames = sum(int(r["n_frames"]) for r in rows)
             conn.execute("DELETE FROM sessions WHERE subject = ?", (subject,))
-            entry = auth.insert_audit(conn, self._clock(), actor, "erase_subject", None, subject,
+            entry = credentials.insert_audit(conn, self._clock(), actor, "erase_subject", None, subject,
                                       {"sessions": list(ids), "n_frames": n_frames})
         self.checkpoint()
         return ErasureReport(subject, ids, n_frames, entry.id)

@@ -26,10 +26,10 @@ from urllib.parse import urlsplit
 
 import pytest
 
-from service.app import create_app
-from service.settings import Settings
+from service.capture.worker import WorkerConfig
+from service.server.app import create_app
+from service.server.settings import Settings
 from service.store import SqliteStore
-from service.worker import WorkerConfig
 from tests.browser.chromium import (
     DEMO_CLIP,
     LOOPBACK_FLAGS,

@@ -39,7 +39,7 @@ def walk_recording() -> tuple[Path, float]:
     gen = _generator()
     if WALK.exists():
         return WALK, float(gen.CADENCE)
-    from core.recording import save_recording
+    from core.io.recording import save_recording
 
     path = temp_dir() / "walk_soma.npz"
     save_recording(path, gen.build(), float32=True)

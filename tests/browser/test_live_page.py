@@ -16,11 +16,11 @@ import httpx
 import msgpack
 import numpy as np
 
-from core.recording import Recording, save_recording
+from core.io.recording import Recording, save_recording
 from core.synthetic import pose_from_angles, squat_angles
 from core.tables import load_table
+from service.capture.worker import WorkerConfig
 from service.store import Role
-from service.worker import WorkerConfig
 from tests.browser.conftest import ROOT, SocketLog, artifact, guarded_page, replay
 from tests.service.serving import free_port
 

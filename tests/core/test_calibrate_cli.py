@@ -13,8 +13,8 @@ from typing import Any
 
 import pytest
 
-from core.calibrate import main, resolve_skeleton
-from core.synthetic_dataset import make_synthetic_dataset
+from core.calibration.cli import main, resolve_skeleton
+from core.calibration.synthetic_dataset import make_synthetic_dataset
 from core.tables import load_table
 
 ROOT = Path(__file__).parents[2]
@@ -130,7 +130,7 @@ def test_bad_input_names_the_trial_and_field(dataset: Any, tmp_path: Path,
 
 def _manifest_rows(path: Path) -> list[dict[str, str]]:
     """The cohort's manifest as JSON rows with absolute paths (CSV or JSON source)."""
-    from core.trials import load_manifest
+    from core.calibration.trials import load_manifest
 
     out = []
     for s in load_manifest(path):
@@ -143,6 +143,6 @@ def _manifest_rows(path: Path) -> list[dict[str, str]]:
 
 
 def test_module_entry_point_runs() -> None:
-    out = subprocess.run([sys.executable, "-m", "core.calibrate", "evaluate", "missing.csv", "--table",
+    out = subprocess.run([sys.executable, "-m", "core.calibration.cli", "evaluate", "missing.csv", "--table",
                           "soma_gemx"], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 2 and out.stderr.startswith("error: ")

@@ -13,8 +13,8 @@ import pytest
 from core.extract import main
 from core.extractor import extract_batch
 from core.filters import FilterSpec
-from core.motfile import MotionFileError, read_mot
-from core.recording import load_recording
+from core.io.motfile import MotionFileError, read_mot
+from core.io.recording import load_recording
 from core.tables import load_table
 
 ROOT = Path(__file__).parents[2]
@@ -43,7 +43,7 @@ def test_legacy_storage_reader_accepts_a_nan_free_file(tmp_path: Path) -> None:
     rec = load_recording(EXAMPLE)
     series = extract_batch(load_table("soma_gemx"), rec.R, rec.t, segments=rec.segments, rest=rec.rest)
     keep = [i for i, c in enumerate(series.channels) if c.name != "pelvis_rotation"]
-    from core.motfile import write_mot
+    from core.io.motfile import write_mot
 
     out = tmp_path / "nonan.mot"
     write_mot(out, series.t, series.angles[:, keep], [series.channels[i].name for i in keep])

@@ -9,10 +9,10 @@ from types import ModuleType
 import numpy as np
 import pytest
 
+from core.analysis.summary import summarise
 from core.extractor import extract_batch
 from core.filters import FilterSpec
-from core.recording import load_recording
-from core.summary import summarise
+from core.io.recording import load_recording
 from core.tables import load_table
 
 ROOT = Path(__file__).parents[2]

@@ -12,9 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from core.extractor import extract_batch, joint_components
-from core.filters import FilterSpec
-from core.fitting import (
+from core.calibration.fitting import (
     FitResult,
     FitSettings,
     align_trial,
@@ -26,10 +24,12 @@ from core.fitting import (
     select_lambda,
     write_table,
 )
+from core.calibration.synthetic_dataset import make_synthetic_dataset
+from core.calibration.trials import Trial, load_trials, reference_at
+from core.extractor import extract_batch, joint_components
+from core.filters import FilterSpec
 from core.pelvis import PelvisSpec, relative_yaw_deg_array, travel_velocity_series
-from core.synthetic_dataset import make_synthetic_dataset
 from core.tables import Table, load_table
-from core.trials import Trial, load_trials, reference_at
 
 OFF = FilterSpec(kind="none")
 FLEXION = ("knee_angle", "hip_flexion", "ankle_angle", "arm_flex", "elbow_flex", "lumbar_extension")

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.recording import Recording, RecordingError, load_recording, save_recording
+from core.io.recording import Recording, RecordingError, load_recording, save_recording
 from core.rotations import matrix_from_rotvec
 
 

@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from core.filters import FilterSpec, filter_series
-from core.repetitions import (
+from core.analysis.repetitions import (
     RepetitionCounter,
     RepetitionSpec,
     RepState,
@@ -16,6 +15,7 @@ from core.repetitions import (
     flexion_channels,
     flexion_signal,
 )
+from core.filters import FilterSpec, filter_series
 from core.synthetic import squat_angles
 
 rng = np.random.default_rng(5)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy import signal
 
+from core.analysis.gait import GaitSummary, analyse_gait, looks_like_walking, symmetry_index, walking_speed
+from core.analysis.summary import activity_plan, summarise, zero_phase_filter
 from core.extractor import extract_batch
 from core.filters import FilterSpec, filter_series
-from core.gait import GaitSummary, analyse_gait, looks_like_walking, symmetry_index, walking_speed
-from core.summary import activity_plan, summarise, zero_phase_filter
 from core.synthetic import pose_from_angles, squat_angles, walking_path
 from tests.core import handmade
 

@@ -10,10 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.extractor import extract_batch
-from core.filters import FilterSpec
-from core.recording import load_recording
-from core.synthetic_dataset import (
+from core.calibration.synthetic_dataset import (
     CHANNEL_AXIS,
     LONG_AXIS,
     WORLD_AXES,
@@ -23,8 +20,18 @@ from core.synthetic_dataset import (
     make_truth_table,
     truth_document,
 )
+from core.calibration.trials import (
+    Trial,
+    align_trial,
+    check_segments,
+    load_manifest,
+    load_trials,
+    reference_at,
+)
+from core.extractor import extract_batch
+from core.filters import FilterSpec
+from core.io.recording import load_recording
 from core.tables import Table, load_skeleton, load_table, parse_table
-from core.trials import Trial, align_trial, check_segments, load_manifest, load_trials, reference_at
 
 OFF = FilterSpec(kind="none")
 SMALL = {"subjects": 3, "trials_per_subject": 3, "duration_s": 5.0}

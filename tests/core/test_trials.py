@@ -9,11 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.motfile import write_mot
-from core.recording import Recording, save_recording
-from core.rotations import matrix_from_axis_angle
-from core.tables import parse_skeleton
-from core.trials import (
+from core.calibration.trials import (
     Trial,
     TrialError,
     TrialSpec,
@@ -26,6 +22,10 @@ from core.trials import (
     load_trials,
     reference_at,
 )
+from core.io.motfile import write_mot
+from core.io.recording import Recording, save_recording
+from core.rotations import matrix_from_axis_angle
+from core.tables import parse_skeleton
 
 rng = np.random.default_rng(11)
 ROLES = {"pelvis": "p", "chest": "c", "upper_leg_l": "ul", "upper_leg_r": "ur", "lower_leg_l": "ll",

@@ -13,13 +13,9 @@ import numpy as np
 import pytest
 from numpy.typing import ArrayLike
 
-from core.filters import FilterSpec
-from core.fitting import FitSettings
-from core.recording import Recording
-from core.synthetic import pose_from_angles
-from core.tables import Skeleton, Table, load_table, parse_table
-from core.trials import Trial, TrialSpec
-from core.validation import (
+from core.calibration.fitting import FitSettings
+from core.calibration.trials import Trial, TrialSpec
+from core.calibration.validation import (
     MATCHED_15,
     ChannelScore,
     Evaluation,
@@ -34,6 +30,10 @@ from core.validation import (
     to_csv,
     to_markdown,
 )
+from core.filters import FilterSpec
+from core.io.recording import Recording
+from core.synthetic import pose_from_angles
+from core.tables import Skeleton, Table, load_table, parse_table
 from tests.core import handmade
 
 OFF = FilterSpec(kind="none")
@@ -315,7 +315,7 @@ class FitResultDouble:
 
 @dataclass
 class RecordingFitterDouble:
-    """Stands in for ``core.fitting.fit_table``: returns the hand-made table under the fold's
+    """Stands in for ``core.calibration.fitting.fit_table``: returns the hand-made table under the fold's
     id and records which trials each call was trained on."""
 
     calls: dict[str, list[str]] = field(default_factory=dict)

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from service.__main__ import _first_key, main
-from service.settings import Settings, SettingsError, settings_from
+from service.server.settings import Settings, SettingsError, settings_from
 from service.store import Role, SqliteStore
 
 

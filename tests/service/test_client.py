@@ -1,4 +1,4 @@
-"""The reference client (service/client.py) against the real service on loopback, and its parts."""
+"""The reference client (service/cli/client.py) against the real service on loopback, and its parts."""
 
 from __future__ import annotations
 
@@ -21,10 +21,10 @@ from websockets.frames import Close
 from websockets.sync.client import connect
 
 from core.extractor import extract_batch
-from core.recording import load_recording
+from core.io.recording import load_recording
 from core.tables import load_table
-from service.app import create_app
-from service.client import (
+from service.capture.worker import WorkerConfig
+from service.cli.client import (
     KEY_ENV,
     ClientError,
     CsvRecorder,
@@ -34,9 +34,9 @@ from service.client import (
     main,
     stream_url,
 )
-from service.settings import Settings
+from service.server.app import create_app
+from service.server.settings import Settings
 from service.store import Role, SqliteStore
-from service.worker import WorkerConfig
 from tests.service.serving import running
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -82,9 +82,9 @@ def test_records_frames_to_csv_with_the_hellos_channels_in_order(
 
 @contextmanager
 def client(*args: str, key: str) -> Iterator[subprocess.Popen[str]]:
-    """``python -m service.client ARGS`` with the key in the environment; killed if still running."""
+    """``python -m service.cli.client ARGS`` with the key in the environment; killed if still running."""
     env = {**os.environ, KEY_ENV: key, "PYTHONPATH": str(ROOT)}
-    with subprocess.Popen([sys.executable, "-m", "service.client", *args], stdout=subprocess.PIPE,
+    with subprocess.Popen([sys.executable, "-m", "service.cli.client", *args], stdout=subprocess.PIPE,
                           stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT) as proc:
         try:
             yield proc

@@ -26,16 +26,16 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from core.extractor import extract_batch
-from core.recording import load_recording
+from core.io.recording import load_recording
+from core.rig.landmark_rig import SEGMENTS
 from core.tables import load_table
-from service.app import create_app
-from service.auth import Role
-from service.estimators.landmark_rig import SEGMENTS
-from service.ingest import IngestConfig, IngestHub
-from service.protocol import decode_frame
-from service.settings import Settings
+from service.capture.worker import WorkerConfig
+from service.server.access import Role
+from service.server.app import create_app
+from service.server.ingest.ingest import IngestConfig, IngestHub
+from service.server.protocol import decode_frame
+from service.server.settings import Settings
 from service.store import InviteScope, SqliteStore
-from service.worker import WorkerConfig
 from tests.service.serving import running
 from tests.service.test_landmark_rig import stick_figure
 

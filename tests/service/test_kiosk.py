@@ -13,12 +13,12 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from service.app import create_app
-from service.auth import Access
-from service.sessions import CREATED_BY, may_read_session, watched_session
-from service.settings import Settings
+from service.capture.worker import WorkerConfig
+from service.server.access import Access
+from service.server.app import create_app
+from service.server.sessions.routes import CREATED_BY, may_read_session, watched_session
+from service.server.settings import Settings
 from service.store import Role, SqliteStore
-from service.worker import WorkerConfig
 from tests.service.serving import running
 from tests.service.test_sessions import CONSENT, instance, wait_ready
 

@@ -12,15 +12,15 @@ import pytest
 
 from core.extractor import extract_batch
 from core.filters import FilterSpec
-from core.synthetic import pose_from_angles
-from core.tables import load_table
-from service.estimators.landmark_rig import (
+from core.rig.landmark_rig import (
     LANDMARKS,
     RIG_FROM_MEDIAPIPE,
     SEGMENTS,
     rig_confidence,
     rig_rotations,
 )
+from core.synthetic import pose_from_angles
+from core.tables import load_table
 
 TABLE = load_table("mediapipe_landmarks")
 IDX = {n: i for i, n in enumerate(LANDMARKS)}

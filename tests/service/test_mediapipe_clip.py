@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from scipy.signal import find_peaks
 
-from core.motfile import read_mot
-from core.recording import load_recording
-from service.estimators.mediapipe_pose import MediaPipePoseEstimator
-from service.process import ProcessResult, process_file
-from service.worker import DEMO_CLIP
+from core.io.motfile import read_mot
+from core.io.recording import load_recording
+from service.capture.estimators.mediapipe import MediaPipePoseEstimator
+from service.capture.worker import DEMO_CLIP
+from service.cli.process import ProcessResult, process_file
 
 ROOT = Path(__file__).resolve().parents[2]
 WALK = slice(10, 150)

@@ -14,8 +14,8 @@ import pytest
 
 from core.rotations import inspect_rotations
 from core.tables import load_skeleton, load_table
-from service.estimators.base import Estimator, EstimatorError
-from service.estimators.onnx_model import (
+from service.capture.estimators.base import Estimator, EstimatorError
+from service.capture.estimators.onnx.estimator import (
     InputSpec,
     Normalisation,
     OnnxEstimator,

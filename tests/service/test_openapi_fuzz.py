@@ -9,10 +9,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-from service.app import create_app
-from service.settings import Settings
+from service.capture.worker import WorkerConfig
+from service.server.app import create_app
+from service.server.settings import Settings
 from service.store import Role, SqliteStore
-from service.worker import WorkerConfig
 from tests.service.serving import running
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -22,17 +22,17 @@ import pytest
 from websockets.sync.client import ClientConnection, connect
 
 from core.extractor import AngleFrame
-from service import preview as pv
-from service.app import create_app
-from service.estimators.landmark_rig import LANDMARKS
-from service.preview import PreviewImage, PreviewReader, PreviewSlot, PreviewWriter, preview_name
-from service.protocol import decode_frame, encode_frame
-from service.ring_buffer import _Shm, _shm_unlink
-from service.settings import Settings, settings_from
-from service.sources import Backoff
+from core.rig.landmark_rig import LANDMARKS
+from service.capture.sources import Backoff
+from service.capture.supervisor import WorkerState, WorkerSupervisor
+from service.capture.worker import WorkerConfig
+from service.server.app import create_app
+from service.server.protocol import decode_frame, encode_frame
+from service.server.settings import Settings, settings_from
+from service.shm import preview as pv
+from service.shm.preview import PreviewImage, PreviewReader, PreviewSlot, PreviewWriter, preview_name
+from service.shm.ring_buffer import _Shm, _shm_unlink
 from service.store import Role, SqliteStore
-from service.supervisor import WorkerState, WorkerSupervisor
-from service.worker import WorkerConfig
 from tests.service.serving import running
 from tests.service.test_landmark_rig import stick_figure
 
@@ -288,6 +288,9 @@ def preview_app(store: SqliteStore) -> Iterator[tuple[str, dict[str, str]]]:
     keys = {role.value: store.create_api_key(name=role.value, role=role)[1] for role in Role}
     app = create_app(settings=settings(preview=True), store=store, source=WorkerConfig(source="demo"))
     with running(app) as addr:
+        # MediaPipe's start-up (about 2.5 s here) is longer than the snapshot's own wait.
+        wait_for(lambda: httpx.get(f"http://{addr}/health").json()["streams"]["live"]["frames"] > 0, 60,
+                 "the worker's first frame")
         yield addr, keys
 
 

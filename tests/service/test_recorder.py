@@ -17,7 +17,7 @@ import pytest
 
 from core.extractor import AngleExtractor, AngleFrame, extract_batch
 from core.filters import FilterSpec
-from core.recording import load_recording, save_recording
+from core.io.recording import load_recording, save_recording
 from core.tables import Table, load_table
 from service.frames import RotationFrame, StreamInfo
 from service.store import (

@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from service import ring_buffer as rb
 from service.frames import RotationFrame, StreamInfo
-from service.ring_buffer import RingReader, RingState, RingWriter, RotationRing, ring_name
+from service.shm import ring_buffer as rb
+from service.shm.ring_buffer import RingReader, RingState, RingWriter, RotationRing, ring_name
 
 SHM = Path("/dev/shm")
 ROOT = Path(__file__).resolve().parents[2]
@@ -400,7 +400,7 @@ def test_processes_exit_without_close_and_without_warnings(instance: Callable[[]
     script = tmp_path / "ring_exit.py"
     script.write_text(textwrap.dedent("""
         import multiprocessing as mp, sys
-        from service.ring_buffer import RingReader, RingWriter, RotationRing
+        from service.shm.ring_buffer import RingReader, RingWriter, RotationRing
         from tests.service.test_ring_buffer import encoded_frame
 
         def child(name):

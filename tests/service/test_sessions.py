@@ -16,11 +16,11 @@ import httpx
 import numpy as np
 import pytest
 
-from core.motfile import read_mot
-from service.app import create_app
-from service.settings import Settings
+from core.io.motfile import read_mot
+from service.capture.worker import WorkerConfig
+from service.server.app import create_app
+from service.server.settings import Settings
 from service.store import Role, SqliteStore
-from service.worker import WorkerConfig
 from tests.service.serving import running
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -122,7 +122,7 @@ def test_roles_and_the_audit_log(store: SqliteStore) -> None:
     assert {("create", "key"), ("start", "key"), ("stop", "key"), ("read", "key"), ("export_csv", "key"),
             ("delete", "key")} <= actions
     for key in keys.values():  # the log names key ids, never the secret
-        assert all(key.split("_")[2] not in e["actor"] for e in log)
+        assert all(key.split("_", 2)[2] not in e["actor"] for e in log)
 
 
 def free_port() -> int:

@@ -23,10 +23,9 @@ import cv2
 import numpy as np
 import pytest
 
-from service.frames import ImageFrame
-from service.grabber import GrabberState, LatestFrameGrabber
-from service.push import PushChannel, PushSource, check_jpeg
-from service.sources import (
+from service.capture.grabber import GrabberState, LatestFrameGrabber
+from service.capture.push import PushChannel, PushSource, check_jpeg
+from service.capture.sources import (
     Backoff,
     CameraSource,
     FileSource,
@@ -36,6 +35,7 @@ from service.sources import (
     StreamSource,
     open_source,
 )
+from service.frames import ImageFrame
 
 SIZE = (64, 48)  # (width, height)
 FAST = Backoff(initial=0.05, maximum=0.2)

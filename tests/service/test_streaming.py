@@ -16,13 +16,13 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from core.extractor import extract_batch
-from core.recording import load_recording
+from core.io.recording import load_recording
 from core.tables import load_table
-from service.app import create_app
-from service.protocol import PROTOCOL_VERSION, decode_frame
-from service.settings import Settings
+from service.capture.worker import WorkerConfig
+from service.server.app import create_app
+from service.server.protocol import PROTOCOL_VERSION, decode_frame
+from service.server.settings import Settings
 from service.store import Role, SqliteStore
-from service.worker import WorkerConfig
 from tests.service.serving import running
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -83,7 +83,7 @@ def test_a_table_that_is_not_clinical_says_so(store: SqliteStore) -> None:
 
 
 def _mhr_recording() -> Path:
-    from core.recording import Recording, save_recording
+    from core.io.recording import Recording, save_recording
     from core.synthetic import pose_from_angles
 
     table = load_table("mhr_sam3d")

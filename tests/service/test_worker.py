@@ -18,15 +18,15 @@ import numpy as np
 import pytest
 
 from core.extractor import extract_batch
-from core.recording import Recording, load_recording, save_recording
+from core.io.recording import Recording, load_recording, save_recording
+from core.rig.landmark_rig import SEGMENTS
 from core.synthetic import pose_from_angles
 from core.tables import load_table
-from service.estimators.landmark_rig import SEGMENTS
+from service.capture.sources import Backoff
+from service.capture.supervisor import WorkerState, WorkerSupervisor
+from service.capture.worker import DEMO_CLIP, WorkerConfig
 from service.frames import RotationFrame
-from service.ring_buffer import RingReader
-from service.sources import Backoff
-from service.supervisor import WorkerState, WorkerSupervisor
-from service.worker import DEMO_CLIP, WorkerConfig
+from service.shm.ring_buffer import RingReader
 from tests.service.onnx_test_models import write_constant_estimator
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -1,0 +1,1 @@
+"""Session analysis on angle series: summaries, gait cycles, repetitions."""

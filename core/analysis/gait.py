@@ -1,0 +1,310 @@
+"""Gait metrics from a walk's (zero-phase filtered) joint angles and, when metric, root positions.
+
+Call ``analyse_gait(t, angles, names, root=...)`` on a whole series; nothing is read from a
+clock. Definitions (foot contacts are not observed, so everything rests on the knees):
+
+- *swing*: one excursion of a side's knee flexion (``knee_angle_r`` / ``knee_angle_l``) found by
+  ``core.analysis.repetitions.RepetitionCounter`` with ``GaitSpec.swing`` (flexion, at least 20 degrees,
+  0.25 s) whose ROM is at least ``min_swing_fraction`` (0.5) of the side's median; its peak is
+  the swing-phase knee flexion peak. The relative test drops a loading-response flexion (15-20
+  degrees) that the counter may take for a swing where the record starts. Each swing is one
+  *step* of that leg.
+- *stride time*: the interval between consecutive swing peaks of one side, kept when at most
+  ``max_stride_s`` and 1.5 times the side's median interval (a longer one is a pause, a gap or
+  a missed swing). The stride time is the mean of the kept ones, over both sides for the
+  walk; *cadence* (steps/min) is ``120 / stride time``.
+- *gait cycle*: from one *contact* of a side to its next, where the contact (a proxy for initial
+  contact) is the knee's extension minimum at the end of swing: the lowest knee flexion within
+  ``contact_window`` of a stride after the swing peak. Cycles whose stride is not kept are
+  dropped. Each channel of that side (and every central channel) is resampled over each cycle
+  to ``points`` samples (0-100 %) where it is finite throughout; mean and SD (ddof 1) per point.
+- *ROM per side*: the mean over that side's cycles of ``max - min`` within the cycle, for knee
+  and hip flexion. *Symmetry index* ``SI = 100 * |R - L| / ((R + L) / 2)`` (%; 0 = symmetric).
+- *left-right phase*: the circular mean position of each left swing peak within the right
+  stride around it, in 0..1 (0.5 for an alternating gait, near 0 or 1 when both knees flex
+  together).
+- *walking speed* (m/s): horizontal path length of the low-passed root over the time it covers,
+  horizontal meaning perpendicular to ``up``, between the first and the last gait-cycle contact
+  of either side (the whole record when no cycle was found), so standing before and after a
+  walk-past does not count; only for a metric root. *Stride length*
+  ``= speed * stride time`` (m).
+
+Undefined numbers are NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from core.analysis.repetitions import RepetitionSpec, count_repetitions
+
+__all__ = [
+    "GaitSide",
+    "GaitSpec",
+    "GaitSummary",
+    "Waveform",
+    "analyse_gait",
+    "looks_like_walking",
+    "side_of",
+    "symmetry_index",
+    "walking_speed",
+]
+
+Float = NDArray[np.float64]
+SIDES = ("r", "l")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GaitSpec:
+    """Settings of the gait analysis (degrees, seconds, fractions of a stride)."""
+
+    swing: RepetitionSpec = field(default_factory=lambda: RepetitionSpec(min_duration_s=0.25))
+    min_swing_fraction: float = 0.5
+    max_stride_s: float = 2.5
+    contact_window: float = 0.4
+    points: int = 101
+    min_strides: int = 3  # per side, for ``looks_like_walking``
+    max_gap_s: float = 1.0  # root: a longer hole splits the walk for the speed
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.min_swing_fraction < 1):
+            raise ValueError(f"gait min_swing_fraction: expected in [0, 1), got {self.min_swing_fraction}")
+        if not (0 < self.contact_window < 1):
+            raise ValueError(f"gait contact_window: expected a fraction in (0, 1), got {self.contact_window}")
+        if self.points < 2:
+            raise ValueError(f"gait points: expected >= 2, got {self.points}")
+        if not (self.max_stride_s > 0 and self.max_gap_s > 0):
+            raise ValueError("gait max_stride_s and max_gap_s: expected positive numbers")
+
+
+@dataclass(frozen=True, slots=True)
+class Waveform:
+    """A channel over the gait cycle: ``mean`` and ``sd`` (degrees) at 0..100 %."""
+
+    mean: tuple[float, ...]
+    sd: tuple[float, ...]
+    cycles: int
+
+
+@dataclass(frozen=True, slots=True)
+class GaitSide:
+    """One side's steps, strides, cycles, ROM (degrees) and cycle-normalised waveforms."""
+
+    side: str
+    steps: int
+    strides: int
+    cycles: int
+    stride_time_s: float
+    knee_rom_deg: float
+    hip_rom_deg: float
+    swing_peaks_s: tuple[float, ...]
+    contacts_s: tuple[float, ...]
+    waveforms: Mapping[str, Waveform]
+
+
+@dataclass(frozen=True, slots=True)
+class GaitSummary:
+    """A walk: steps of both legs, cadence (steps/min), stride time (s), walking speed (m/s),
+    stride length (m), knee and hip ROM symmetry indices (%), and per side detail."""
+
+    steps: int
+    cadence_steps_per_min: float
+    stride_time_s: float
+    walking_speed_m_s: float
+    stride_length_m: float
+    knee_rom_symmetry_pct: float
+    hip_rom_symmetry_pct: float
+    left_right_phase: float
+    right: GaitSide | None
+    left: GaitSide | None
+
+
+def side_of(name: str) -> str | None:
+    """``"r"`` / ``"l"`` from an OpenSim-style channel name's suffix, None for a central one."""
+    for s in SIDES:
+        if name.endswith(f"_{s}"):
+            return s
+    return None
+
+
+def symmetry_index(right: float, left: float) -> float:
+    """``100 * |R - L| / ((R + L) / 2)`` in %; NaN when undefined or the mean is not positive."""
+    mean = 0.5 * (right + left)
+    if not (math.isfinite(mean) and mean > 0):
+        return math.nan
+    return 100.0 * abs(right - left) / mean
+
+
+def _median(values: Sequence[float]) -> float:
+    return float(np.median(values)) if len(values) else math.nan
+
+
+def _side(t: Float, x: Float, names: Sequence[str], sides: Sequence[str | None], side: str,
+          spec: GaitSpec) -> tuple[GaitSide, list[float]] | None:
+    if f"knee_angle_{side}" not in names:
+        return None
+    knee = x[:, list(names).index(f"knee_angle_{side}")]
+    swings = count_repetitions(t, knee, spec.swing)
+    typical_rom = _median([e.rom_deg for e in swings])
+    peaks = np.array([e.t_peak for e in swings if e.rom_deg >= spec.min_swing_fraction * typical_rom])
+    k_peak = np.searchsorted(t, peaks)
+    strides = np.diff(peaks)
+    kept = strides <= min(spec.max_stride_s, 1.5 * _median(strides.tolist()))
+    typical = float(strides[kept].mean()) if kept.any() else math.nan
+    contacts: list[int] = []
+    for i, k in enumerate(k_peak.tolist()):
+        stride = float(strides[i]) if i < len(strides) and kept[i] else typical
+        if not math.isfinite(stride):
+            contacts.append(-1)
+            continue
+        stop = int(np.searchsorted(t, peaks[i] + spec.contact_window * stride, side="right"))
+        window = knee[k + 1 : stop]
+        contacts.append(k + 1 + int(np.nanargmin(window)) if np.isfinite(window).any() else -1)
+    cycles = [(contacts[i], contacts[i + 1]) for i in range(len(strides))
+              if kept[i] and 0 <= contacts[i] < contacts[i + 1]]
+    rom: dict[str, float] = {}
+    for joint in ("knee_angle", "hip_flexion"):
+        name = f"{joint}_{side}"
+        if name in names:
+            col = x[:, list(names).index(name)]
+            roms = [float(np.nanmax(col[a : b + 1]) - np.nanmin(col[a : b + 1])) for a, b in cycles
+                    if np.isfinite(col[a : b + 1]).any()]
+            rom[joint] = float(np.mean(roms)) if roms else math.nan
+    waves: dict[str, Waveform] = {}
+    for j, (name, s) in enumerate(zip(names, sides, strict=True)):
+        if s not in (side, None):
+            continue
+        curves = [np.interp(np.linspace(t[a], t[b], spec.points), t[a : b + 1], x[a : b + 1, j])
+                  for a, b in cycles if np.isfinite(x[a : b + 1, j]).all()]
+        if curves:
+            arr = np.array(curves)
+            sd = arr.std(axis=0, ddof=1) if len(curves) > 1 else np.full(spec.points, np.nan)
+            waves[name] = Waveform(tuple(arr.mean(axis=0).tolist()), tuple(sd.tolist()), len(curves))
+    result = GaitSide(
+        side=side,
+        steps=len(peaks),
+        strides=int(kept.sum()),
+        cycles=len(cycles),
+        stride_time_s=typical,
+        knee_rom_deg=rom.get("knee_angle", math.nan),
+        hip_rom_deg=rom.get("hip_flexion", math.nan),
+        swing_peaks_s=tuple(peaks.tolist()),
+        contacts_s=tuple(float(t[c]) for c in contacts if c >= 0),
+        waveforms=waves,
+    )
+    return result, strides[kept].tolist()
+
+
+def _phase(right: GaitSide, left: GaitSide, max_stride_s: float) -> float:
+    """Circular mean position (0..1) of the left swing peaks within the right strides."""
+    tr = np.array(right.swing_peaks_s)
+    phases = []
+    for tl in left.swing_peaks_s:
+        i = int(np.searchsorted(tr, tl, side="right")) - 1
+        if 0 <= i < len(tr) - 1 and tr[i + 1] - tr[i] <= max_stride_s:
+            phases.append((tl - tr[i]) / (tr[i + 1] - tr[i]))
+    if not phases:
+        return math.nan
+    mean = np.exp(2j * np.pi * np.array(phases)).mean()
+    return float(np.angle(mean) / (2 * np.pi) % 1.0)
+
+
+def walking_speed(t: ArrayLike, root: ArrayLike, *, up: ArrayLike = (0.0, 1.0, 0.0),
+                  max_gap_s: float = 1.0) -> float:
+    """Horizontal path length (m) of ``root [T, 3]`` over the time it spans (s), in m/s.
+
+    Pass a low-passed root (stride-frequency sway and estimator jitter add path length). Rows
+    that are not finite are holes; a hole longer than ``max_gap_s`` splits the walk, and the time
+    across it counts for neither. ``up`` (any length, either sign) names the vertical.
+    """
+    t_arr = np.asarray(t, dtype=np.float64)
+    p = np.asarray(root, dtype=np.float64)
+    u = np.asarray(up, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    ok = np.isfinite(p).all(axis=1)
+    tf, pf = t_arr[ok], p[ok]
+    if len(tf) < 2:
+        return math.nan
+    horizontal = pf - (pf @ u)[:, None] * u
+    dt = np.diff(tf)
+    joined = dt <= max_gap_s
+    length = float(np.linalg.norm(np.diff(horizontal, axis=0), axis=1)[joined].sum())
+    duration = float(dt[joined].sum())
+    return length / duration if duration > 0 else math.nan
+
+
+def analyse_gait(
+    t: ArrayLike,
+    angles: ArrayLike,
+    names: Sequence[str],
+    *,
+    sides: Sequence[str | None] | None = None,
+    root: ArrayLike | None = None,
+    up: ArrayLike = (0.0, 1.0, 0.0),
+    spec: GaitSpec | None = None,
+) -> GaitSummary:
+    """Gait metrics of ``angles [T, K]`` (degrees, filtered; NaN = missing) at ``t [T]`` (s).
+
+    ``names`` are the channel names; ``sides`` their sides (default from the ``_r`` / ``_l``
+    suffix). ``root [T, 3]``: low-passed metric root positions for the walking speed, or None.
+    """
+    spec = spec or GaitSpec()
+    t_arr = np.asarray(t, dtype=np.float64)
+    x = np.asarray(angles, dtype=np.float64)
+    if x.ndim != 2 or t_arr.shape != (x.shape[0],) or len(names) != x.shape[1]:
+        raise ValueError(f"analyse_gait: expected t [T], angles [T, K] and K names, got "
+                         f"{list(t_arr.shape)}, {list(x.shape)} and {len(names)}")
+    side_list = [side_of(n) for n in names] if sides is None else list(sides)
+    per_side: dict[str, GaitSide] = {}
+    strides: list[float] = []
+    for s in SIDES:
+        found = _side(t_arr, x, names, side_list, s, spec)
+        if found is not None:
+            per_side[s], kept = found
+            strides += kept
+    right, left = per_side.get("r"), per_side.get("l")
+    stride = float(np.mean(strides)) if strides else math.nan
+    speed = math.nan
+    if root is not None:
+        within = _walking_span(t_arr, per_side.values())
+        speed = walking_speed(t_arr[within], np.asarray(root, dtype=np.float64)[within], up=up,
+                              max_gap_s=spec.max_gap_s)
+    return GaitSummary(
+        steps=sum(g.steps for g in per_side.values()),
+        cadence_steps_per_min=120.0 / stride if stride > 0 else math.nan,
+        stride_time_s=stride,
+        walking_speed_m_s=speed,
+        stride_length_m=speed * stride,
+        knee_rom_symmetry_pct=math.nan if right is None or left is None
+        else symmetry_index(right.knee_rom_deg, left.knee_rom_deg),
+        hip_rom_symmetry_pct=math.nan if right is None or left is None
+        else symmetry_index(right.hip_rom_deg, left.hip_rom_deg),
+        left_right_phase=math.nan if right is None or left is None
+        else _phase(right, left, spec.max_stride_s),
+        right=right,
+        left=left,
+    )
+
+
+def _walking_span(t: Float, sides: Iterable[GaitSide]) -> NDArray[np.bool_]:
+    """Samples from the first gait-cycle contact to the last (of either side); all samples when
+    no cycle was found. Standing before or after the walk must not lower the walking speed."""
+    contacts = [c for side in sides for c in side.contacts_s]
+    if len(contacts) < 2:
+        return np.ones(t.shape, dtype=bool)
+    return (t >= min(contacts)) & (t <= max(contacts))
+
+
+def looks_like_walking(gait: GaitSummary, spec: GaitSpec | None = None) -> bool:
+    """Both knees have ``min_strides`` kept strides and swing in alternation (phase 0.3-0.7)."""
+    spec = spec or GaitSpec()
+    if gait.right is None or gait.left is None:
+        return False
+    if min(gait.right.strides, gait.left.strides) < spec.min_strides:
+        return False
+    return 0.3 <= gait.left_right_phase <= 0.7

@@ -1,0 +1,1 @@
+"""File formats: recordings (.npz) and angle series (.mot/.csv)."""

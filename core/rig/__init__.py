@@ -1,0 +1,1 @@
+"""The landmark rig: segment rotations from 3D body landmarks (pure numpy)."""

@@ -1,0 +1,1 @@
+"""The capture worker process: sources, estimators, the worker and its supervisor."""

@@ -1,0 +1,1 @@
+"""Any ONNX body model through onnxruntime, described by a manifest."""

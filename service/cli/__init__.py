@@ -1,0 +1,1 @@
+"""Command-line tools: the live console, offline processing, the reference client."""

@@ -1,0 +1,1 @@
+"""The web server process: FastAPI routes, WebSocket streams, pages."""

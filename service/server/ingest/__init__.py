@@ -1,0 +1,1 @@
+"""Frames pushed in over WebSockets: rotations, browser landmarks, browser camera JPEGs."""

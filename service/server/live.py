@@ -1,0 +1,176 @@
+"""A live stream: ring buffer -> extractor -> encoded frames for the broadcaster and recorders.
+
+``LiveStream.pump`` is one asyncio task per stream. It polls the ring (a read costs a few
+microseconds and never blocks), runs the stateful extractor on each new rotation frame, encodes
+the angle frame once per wire format and hands it to the stream's ``Broadcaster`` and to any
+frame listeners (session recorders). The extractor is rebuilt, and a new ``hello`` announced,
+whenever the stream's layout changes (another estimator or table).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.analysis.repetitions import RepetitionCounter, RepetitionSpec, flexion_channels, flexion_signal
+from core.extractor import AngleExtractor, AngleFrame
+from core.filters import FilterSpec
+from core.tables import Table, load_table
+from service.frames import RotationFrame, StreamInfo
+from service.server.broadcast import Broadcaster
+from service.server.protocol import encode_frame, hello_message
+from service.shm.ring_buffer import RingReader
+
+__all__ = ["FrameListener", "LiveFrame", "LiveStream", "StreamExtractor"]
+
+
+@dataclass(frozen=True, slots=True)
+class LiveFrame:
+    """What listeners get per frame: the estimator's frame, raw and filtered angles, its seq."""
+
+    seq: int
+    rotation: RotationFrame
+    raw: AngleFrame
+    filtered: AngleFrame
+
+
+FrameListener = Callable[[LiveFrame], None]
+
+
+class StreamExtractor:
+    """Raw and filtered ``AngleExtractor``s that follow a stream's ``StreamInfo``.
+
+    ``table`` overrides the stream's own table (by id or path).
+    """
+
+    def __init__(self, *, filter: FilterSpec | None = None, table: str | None = None) -> None:
+        self.filter = filter or FilterSpec()
+        self.table_override = table
+        self.info: StreamInfo | None = None
+        self.table: Table | None = None
+        self.filtered: AngleExtractor | None = None
+        self.raw: AngleExtractor | None = None
+
+    def changed(self, info: StreamInfo) -> bool:
+        return info != self.info
+
+    def rebuild(self, info: StreamInfo) -> None:
+        table = load_table(self.table_override or info.table)
+        kw = {"segments": info.segments, "rest": info.rest, "up": info.up}
+        self.filtered = AngleExtractor(table, filter=self.filter, **kw)  # type: ignore[arg-type]
+        self.raw = AngleExtractor(table, filter=FilterSpec(kind="none"), **kw)  # type: ignore[arg-type]
+        self.table, self.info = table, info
+
+    def update(self, frame: RotationFrame) -> tuple[AngleFrame, AngleFrame]:
+        """(raw, filtered) angles of ``frame``; rebuilds first when its stream changed."""
+        if self.changed(frame.info) or self.filtered is None or self.raw is None:
+            self.rebuild(frame.info)
+        assert self.filtered is not None and self.raw is not None
+        raw = self.raw.update(frame.R, frame.t, frame.root)
+        return raw, self.filtered.update(frame.R, frame.t, frame.root)
+
+
+class LiveStream:
+    """One stream (``id``) read from a ring by ``reader`` (see module docstring), or fed frame by
+    frame through ``process`` (ingest connections: ``reader`` None, no pump task).
+
+    ``monotonic_clock``: the stream's capture times are this machine's ``time.monotonic()`` (a
+    camera, a pushed browser frame), so the capture-to-send age can be measured; False for
+    media or replay times. ``keypoints``: pass the estimator's image keypoints on to the
+    clients (the opt-in preview: ``keypoints`` in the hello, ``kp`` in each frame) when the
+    stream's info names any.
+    """
+
+    def __init__(self, stream_id: str, reader: RingReader | None, *, extractor: StreamExtractor | None = None,
+                 broadcaster: Broadcaster | None = None, poll_s: float = 0.004,
+                 monotonic_clock: bool = False, keypoints: bool = False) -> None:
+        self.id = stream_id
+        self.reader = reader
+        self.extractor = extractor or StreamExtractor()
+        self.broadcaster = broadcaster or Broadcaster()
+        self.poll_s = poll_s
+        self.monotonic_clock = monotonic_clock
+        self.keypoints = keypoints
+        self._kp_count: int | None = None  # keypoints per frame, while they are sent
+        self.listeners: list[FrameListener] = []
+        self.hello: str | None = None
+        self.seq = 0
+        self.reps = RepetitionCounter(RepetitionSpec(direction="auto"))
+        self._rep_channels: tuple[int, ...] = ()
+        self.frames_in = 0
+        self.missed = 0
+        self.process_s: deque[float] = deque(maxlen=600)  # extraction + encoding per frame
+        self._rate: deque[float] = deque(maxlen=61)
+
+    @property
+    def nominal_rate_hz(self) -> float | None:
+        if len(self._rate) < 3:
+            return None
+        dt = float(np.median(np.diff(np.asarray(self._rate))))
+        return 1.0 / dt if dt > 0 else None
+
+    def step(self) -> int:
+        """Process every frame that arrived in the ring since the last call; returns how many."""
+        if self.reader is None:
+            return 0
+        frames, missed = self.reader.read_new()
+        self.missed += missed
+        for frame in frames:
+            self.process(frame)
+        return len(frames)
+
+    def process(self, frame: RotationFrame) -> LiveFrame:
+        """Extract, encode once, publish and hand to listeners one rotation frame."""
+        start = time.perf_counter()
+        ex = self.extractor
+        if ex.changed(frame.info) or self.hello is None:
+            ex.rebuild(frame.info)
+            self._announce(frame.info)
+        raw, filtered = ex.update(frame)
+        self._rate.append(frame.t)
+        if self._rep_channels and filtered.valid:
+            self.reps.update(frame.t, float(flexion_signal(filtered.angles, self._rep_channels)))
+        now = time.monotonic()
+        age = (now - frame.t) * 1e3 if self.monotonic_clock else None
+        kp = frame.keypoints
+        if kp is not None and kp.shape != (self._kp_count, 3):
+            kp = None  # not the layout the hello announced
+        encoded = encode_frame(filtered, seq=self.seq, sent_ms=time.time_ns() // 1_000_000, age_ms=age,
+                               reps=self.reps.count, json_too=self.broadcaster.wants_json,
+                               with_keypoints=self._kp_count is not None, keypoints=kp)
+        self.broadcaster.publish(encoded)
+        live = LiveFrame(seq=self.seq, rotation=frame, raw=raw, filtered=filtered)
+        for listener in list(self.listeners):
+            listener(live)
+        self.seq += 1
+        self.frames_in += 1
+        self.process_s.append(time.perf_counter() - start)
+        return live
+
+    def _announce(self, info: StreamInfo) -> None:
+        ex = self.extractor
+        assert ex.table is not None and ex.filtered is not None
+        self._rep_channels = flexion_channels([c.name for c in ex.filtered.channels])
+        self.reps.reset()
+        self._kp_count = len(info.keypoint_names) if self.keypoints and info.keypoint_names else None
+        self.hello = hello_message(stream_id=self.id, info=info, table=ex.table,
+                                   channels=ex.filtered.channels, filter=ex.filtered.filter_info(),
+                                   nominal_rate_hz=self.nominal_rate_hz, keypoints=self.keypoints)
+        self.broadcaster.announce(self.hello)
+
+    async def pump(self) -> None:
+        """Process the ring's new frames forever (cancel the task to stop), yielding to the event
+        loop between frames so that a backlog never starves the clients' senders."""
+        assert self.reader is not None, "a fed stream (no ring) has no pump"
+        while True:
+            frames, missed = self.reader.read_new()
+            self.missed += missed
+            for frame in frames:
+                self.process(frame)
+                await asyncio.sleep(0)
+            await asyncio.sleep(self.poll_s)

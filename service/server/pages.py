@@ -1,0 +1,119 @@
+"""The browser screens: HTML pages, their scripts and the vendored browser libraries.
+
+Everything a page loads comes from this app (the kiosk may be offline; nothing from a CDN):
+
+- ``/``, ``/live``, ``/kiosk``, ``/sessions``: the pages (``service/server/ui/pages/*.html``);
+- ``/static/...``: our CSS and JavaScript modules (``service/server/ui/static``);
+- ``/vendor/<name>/...``: the built files of the npm packages in ``service/server/ui/package.json``
+  (installed by ``scripts/setup`` with ``npm ci`` into ``service/server/ui/node_modules``, never
+  committed). ``VENDORED`` names the folder served for each; nothing else of node_modules is.
+- ``GET /api/whoami``: the caller's role, so a page knows whether to ask for a key.
+
+Pages carry no patient data: they fetch it with the user's key (REST) or a ticket (WebSocket).
+A Content-Security-Policy of ``'self'`` only keeps a page from loading anything elsewhere.
+"""
+
+from __future__ import annotations
+
+import mimetypes
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import FastAPI, HTTPException, Request, Response
+from fastapi.responses import FileResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
+
+from service.server.access import Access, requires
+
+__all__ = ["PAGES", "VENDORED", "WEB", "add_page_routes", "vendor_missing"]
+
+WEB = Path(__file__).with_name("ui")
+PAGES = ("live", "kiosk", "sessions")
+#: URL name -> (npm package, folder of it that is served, its licence file)
+VENDORED: dict[str, tuple[str, str, str]] = {
+    "mediapipe-pose": ("@mediapipe/pose", "", "README.md"),  # Apache-2.0 (package.json "license")
+    "uplot": ("uplot", "dist", "LICENSE"),  # MIT
+    "msgpack": ("@msgpack/msgpack", "dist.esm", "LICENSE"),  # ISC
+}
+
+# The WASM needs 'wasm-unsafe-eval'; MediaPipe's Emscripten loader also evaluates code it fetched
+# from us ('unsafe-eval'). 'self' covers same-origin ws:/wss: in current browsers.
+CSP = ("default-src 'self'; script-src 'self' 'wasm-unsafe-eval' 'unsafe-eval'; "
+       "style-src 'self' 'unsafe-inline'; img-src 'self' blob: data:; media-src 'self' blob: mediastream:; "
+       "connect-src 'self'; worker-src 'self' blob:; frame-ancestors 'none'; base-uri 'none'; "
+       "form-action 'self'")
+_HEADERS = {"Content-Security-Policy": CSP, "X-Content-Type-Options": "nosniff",
+            "Referrer-Policy": "no-referrer", "Permissions-Policy": "camera=(self), microphone=()"}
+
+mimetypes.add_type("text/javascript", ".mjs")
+mimetypes.add_type("text/javascript", ".js")
+mimetypes.add_type("application/wasm", ".wasm")
+
+
+def _vendor_dir(name: str) -> Path:
+    package, sub, _ = VENDORED[name]
+    return WEB / "node_modules" / package / sub
+
+
+def vendor_missing() -> list[str]:
+    """The vendored packages that are not installed (``scripts/setup`` installs them)."""
+    return [VENDORED[n][0] for n in VENDORED if not _vendor_dir(n).is_dir()]
+
+
+def add_page_routes(app: FastAPI) -> None:
+    """Register the pages, ``/static``, ``/vendor/*`` and ``/api/whoami`` on ``app``."""
+
+    @app.middleware("http")
+    async def security_headers(request: Request, call_next: Any) -> Response:
+        response: Response = await call_next(request)
+        path = request.url.path
+        if not path.startswith(("/api/", "/ws/", "/metrics", "/health", "/docs", "/openapi", "/redoc")):
+            for k, v in _HEADERS.items():
+                response.headers.setdefault(k, v)
+        return response
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(WEB / "pages" / "index.html")
+
+    for page in PAGES:
+        app.add_api_route(f"/{page}", _page_handler(page), methods=["GET"], include_in_schema=False)
+        app.add_api_route(f"/{page}.html", _redirect(page), methods=["GET"], include_in_schema=False)
+
+    app.mount("/static", StaticFiles(directory=WEB / "static"), name="static")
+    for name in VENDORED:
+        folder = _vendor_dir(name)
+        if folder.is_dir():
+            app.mount(f"/vendor/{name}", StaticFiles(directory=folder), name=f"vendor-{name}")
+        else:
+            app.add_api_route(f"/vendor/{name}/{{rest:path}}", _not_installed(name), methods=["GET"],
+                              include_in_schema=False)
+
+    @app.get("/api/whoami", tags=["auth"])
+    def whoami(request: Request, access: Annotated[Access, requires("write_sessions")]) -> dict[str, Any]:
+        """The caller's role (a page asks for a key when this answers 401)."""
+        rt = request.app.state.runtime
+        return {"role": access.role, "actor": access.actor, "auth": not rt.settings.no_auth,
+                "vendor_missing": vendor_missing()}
+
+
+def _page_handler(page: str) -> Any:
+    def handler() -> FileResponse:
+        return FileResponse(WEB / "pages" / f"{page}.html", headers={"Cache-Control": "no-cache"})
+    handler.__name__ = f"page_{page}"
+    return handler
+
+
+def _redirect(page: str) -> Any:
+    def handler() -> RedirectResponse:
+        return RedirectResponse(f"/{page}")
+    handler.__name__ = f"redirect_{page}"
+    return handler
+
+
+def _not_installed(name: str) -> Any:
+    def handler(rest: str) -> None:
+        raise HTTPException(503, f"the browser library {VENDORED[name][0]} is not installed; "
+                                 "run scripts/setup (it runs npm ci in service/server/ui)")
+    handler.__name__ = f"vendor_missing_{name.replace('-', '_')}"
+    return handler

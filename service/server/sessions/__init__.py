@@ -1,0 +1,1 @@
+"""Recorded sessions over REST: rules, models, the recording lifecycle, routes, import."""
