@@ -6,8 +6,8 @@ estimated to at most 640 x 720 px, encodes it as JPEG (quality 70) at most 15 ti
 and publishes it into the slot; the service process (``PreviewReader``) polls it and streams it
 to the browser pages (``GET /api/preview.mjpg``). Images are never written to disk.
 
-Roles, as for the rotation ring (``service.shm.ring_buffer``, whose shared-memory helpers this
-module uses: ``shm_open`` + ``mmap``, unknown to ``multiprocessing``'s resource tracker). The
+Roles, as for the rotation ring (``service.shm.ring_buffer``; both map their segments through
+``service.shm.segments``: ``shm_open`` + ``mmap``, unknown to ``multiprocessing``'s resource tracker). The
 *owner* (the ``WorkerSupervisor``) creates the slot, ``PreviewSlot.create(instance)``, and
 unlinks it on ``close()``, ``__exit__`` or at interpreter exit; a stale slot of the same name
 left by a crash is removed at creation unless its recorded owner is alive. One *writer* (the
@@ -50,7 +50,7 @@ import cv2
 import numpy as np
 
 from service.frames import ImageFrame
-from service.shm.ring_buffer import _alive, _Shm, _shm_unlink, remove_stale_segment, ring_name
+from service.shm.segments import Shm, check_instance, pid_alive, remove_stale_segment, shm_unlink
 
 __all__ = [
     "DEFAULT_CAPACITY",
@@ -83,8 +83,7 @@ class SlotState(enum.Enum):
 
 def preview_name(instance: str) -> str:
     """The shared-memory name of an instance's preview slot, ``jointangles-<instance>-preview``."""
-    ring_name(instance)  # the same rules for the instance
-    return f"jointangles-{instance}-preview"
+    return f"jointangles-{check_instance(instance)}-preview"
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,7 +101,7 @@ class PreviewImage:
 class _Handle:
     """A mapping of a slot: what owner, writer and reader share."""
 
-    def __init__(self, shm: _Shm, name: str) -> None:
+    def __init__(self, shm: Shm, name: str) -> None:
         self._shm = shm
         self._name = name
         self._q: memoryview = shm.buf[:_HEADER_BYTES].cast("q")
@@ -130,14 +129,14 @@ class _Handle:
                                f"got {self._state.value}")
 
     @staticmethod
-    def _open(name: str) -> _Shm:
+    def _open(name: str) -> Shm:
         """Map the existing slot ``name``, checking its header."""
         if not isinstance(name, str) or not name.startswith("jointangles-") or not name.endswith("-preview"):
             raise ValueError(f"name: expected a preview slot name jointangles-<instance>-preview "
                              f"(see preview_name), got {name!r}")
         preview_name(name[len("jointangles-"):-len("-preview")])
         try:
-            shm = _Shm(name)
+            shm = Shm(name)
         except FileNotFoundError:
             raise FileNotFoundError(f"no preview slot named {name!r} (/dev/shm/{name}): "
                                     f"is its owner running?") from None
@@ -177,7 +176,7 @@ class _Handle:
 class PreviewSlot(_Handle):
     """The owner's handle: creates the slot, and unlinks it on ``close()`` or at exit."""
 
-    def __init__(self, shm: _Shm, name: str) -> None:
+    def __init__(self, shm: Shm, name: str) -> None:
         super().__init__(shm, name)
         self._pid = os.getpid()
         _OWNED.add(name)
@@ -197,10 +196,10 @@ class PreviewSlot(_Handle):
             raise ValueError(f"capacity: expected an integer in [1024, {64 << 20}] bytes, got {capacity!r}")
         size = _HEADER_BYTES + capacity
         try:
-            shm = _Shm(name, create=True, size=size)
+            shm = Shm(name, create=True, size=size)
         except FileExistsError:
             _remove_stale(name)
-            shm = _Shm(name, create=True, size=size)
+            shm = Shm(name, create=True, size=size)
         head = shm.buf[:_HEADER_BYTES].cast("q")
         for word, value in {_H_VERSION: _VERSION, _H_CAPACITY: capacity, _H_OWNER: os.getpid()}.items():
             head[word] = value
@@ -215,7 +214,7 @@ class PreviewSlot(_Handle):
             atexit.unregister(self.close)
             if os.getpid() == self._pid:
                 self._q[_H_CLOSED] = 1
-                _shm_unlink(self._name)
+                shm_unlink(self._name)
                 _OWNED.discard(self._name)
         super().close()
 
@@ -228,7 +227,7 @@ def _remove_stale(name: str) -> None:
 class PreviewWriter(_Handle):
     """The one producer of a slot: ``publish`` replaces the image held; it never waits."""
 
-    def __init__(self, shm: _Shm, name: str) -> None:
+    def __init__(self, shm: Shm, name: str) -> None:
         super().__init__(shm, name)
         q = self._q
         if q[_H_LOCK] & 1:  # a killed writer left it mid-write: drop its torn image
@@ -244,7 +243,7 @@ class PreviewWriter(_Handle):
         head = shm.buf[:_HEADER_BYTES].cast("q")
         writer: int = head[_H_WRITER]
         head.release()
-        if writer != os.getpid() and _alive(writer):
+        if writer != os.getpid() and pid_alive(writer):
             shm.close()
             raise RuntimeError(f"preview slot {name!r} already has a writer (pid {writer}); "
                                f"a slot has a single producer")
@@ -283,7 +282,7 @@ class PreviewWriter(_Handle):
 class PreviewReader(_Handle):
     """A consumer of a slot: ``latest(after=seq)`` polls it (one word read when nothing is new)."""
 
-    def __init__(self, shm: _Shm, name: str) -> None:
+    def __init__(self, shm: Shm, name: str) -> None:
         super().__init__(shm, name)
         self.torn = 0  # copies discarded because the writer changed the image meanwhile
 

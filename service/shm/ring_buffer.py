@@ -30,9 +30,10 @@ survives a crash in ``/dev/shm``; ``create`` removes a stale one of the same nam
 owner recorded in it is still alive (``FileExistsError``).
 
 Resource tracker (cpython gh-82300). The ring maps its segment with ``shm_open`` + ``mmap``
-itself rather than through ``multiprocessing.shared_memory.SharedMemory``, so no process ever
-registers it with ``multiprocessing``'s resource tracker (see ``_Shm`` for why unregistering
-after attaching is not enough on 3.11): a worker exiting or being killed never unlinks the
+itself (``service.shm.segments.Shm``, shared with the preview slot) rather than through
+``multiprocessing.shared_memory.SharedMemory``, so no process ever registers it with
+``multiprocessing``'s resource tracker (``Shm`` says why unregistering after attaching is not
+enough on 3.11): a worker exiting or being killed never unlinks the
 owner's segment or warns about leaked objects. The owner unlinks it itself on ``close()``,
 on ``__exit__`` and at interpreter exit (``atexit``; a SIGTERM handler must exit through
 ``sys.exit`` for that to run); a handle dropped without ``close()`` unmaps when collected.
@@ -66,9 +67,7 @@ from __future__ import annotations
 
 import atexit
 import enum
-import importlib
 import json
-import mmap
 import os
 import re
 import time
@@ -81,6 +80,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.frames import RotationFrame, StreamInfo
+from service.shm.segments import Shm, check_instance, pid_alive, remove_stale_segment, shm_unlink
 
 __all__ = [
     "REASON_BYTES",
@@ -112,7 +112,6 @@ _H_OWNER, _H_WRITER, _H_COUNT, _H_META_LOCK, _H_GEN, _H_META_LEN, _H_META_CRC = 
 _S_LOCK, _S_CRC, _S_SEQ, _S_GEN, _S_INDEX, _S_TIME, _S_J, _S_K, _S_FLAGS, _S_REASON = range(10)
 _VALID, _HAS_ROOT, _HAS_KEYPOINTS, _HAS_CONFIDENCE = 1, 2, 4, 8
 
-_INSTANCE = re.compile(r"[a-z0-9](?:[a-z0-9-]{0,30}[a-z0-9])?")
 _NAME = re.compile(r"jointangles-([a-z0-9-]+)-rotations")
 _RETRIES = 8  # re-reads of a slot whose CRC did not match (weakly ordered CPUs only), or by latest()
 _META_WAIT_S = 0.005  # longest spin while set_stream writes the metadata (tens of microseconds)
@@ -131,10 +130,7 @@ class RingState(enum.Enum):
 
 def ring_name(instance: str) -> str:
     """The shared-memory name of an instance's ring, ``jointangles-<instance>-rotations``."""
-    if not isinstance(instance, str) or not _INSTANCE.fullmatch(instance):
-        raise ValueError(f"instance: expected 1-32 characters of [a-z0-9-], starting and ending "
-                         f"with a letter or digit, got {instance!r}")
-    return f"jointangles-{instance}-rotations"
+    return f"jointangles-{check_instance(instance)}-rotations"
 
 
 @dataclass(frozen=True, slots=True)
@@ -161,69 +157,10 @@ def _check_count(name: str, value: int, low: int, high: int) -> None:
         raise ValueError(f"{name}: expected an integer in [{low}, {high}], got {value!r}")
 
 
-# shm_open/shm_unlink, as multiprocessing.shared_memory calls them (no public binding exists)
-_posixshmem: Any = importlib.import_module("_posixshmem")
-
-
-class _Shm:
-    """A POSIX shared-memory segment mapped into this process, unknown to any resource tracker.
-
-    Not ``multiprocessing.shared_memory.SharedMemory``: on 3.11 that registers the segment with
-    the resource tracker also on attach (gh-82300), and unregistering right after attaching
-    races when processes share a tracker (spawned children do): REGISTER, REGISTER,
-    UNREGISTER, UNREGISTER makes the tracker print a KeyError traceback. ``track=False`` comes
-    only with 3.13.
-    """
-
-    def __init__(self, name: str, *, create: bool = False, size: int = 0) -> None:
-        flags = os.O_RDWR | (os.O_CREAT | os.O_EXCL if create else 0)
-        fd: int = _posixshmem.shm_open("/" + name, flags, mode=0o600)
-        try:
-            if create:
-                os.ftruncate(fd, size)
-            self.size = os.fstat(fd).st_size
-            if self.size == 0:
-                raise ValueError(f"shared memory {name!r} is empty: not an initialised rotation ring")
-            self.mm = mmap.mmap(fd, self.size)  # keeps its own descriptor
-        except BaseException:
-            if create:
-                _shm_unlink(name)
-            raise
-        finally:
-            os.close(fd)
-        self.name = name
-        self.buf = memoryview(self.mm)
-
-    def close(self) -> None:
-        self.buf.release()
-        self.mm.close()
-
-
-def _shm_unlink(name: str) -> bool:
-    """Remove the segment ``name``; False if there is none."""
-    try:
-        _posixshmem.shm_unlink("/" + name)
-    except FileNotFoundError:
-        return False
-    return True
-
-
-def _alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 class _Segment:
     """One process's mapping of a ring and the views made into it."""
 
-    def __init__(self, shm: _Shm, layout: _Layout) -> None:
+    def __init__(self, shm: Shm, layout: _Layout) -> None:
         self.shm = shm
         self.layout = layout
         self.buf = shm.buf
@@ -246,7 +183,7 @@ class _Segment:
                              f"(see ring_name), got {name!r}")
         ring_name(match.group(1))  # same rules as for create
         try:
-            shm = _Shm(name)
+            shm = Shm(name)
         except FileNotFoundError:
             raise FileNotFoundError(f"no rotation ring named {name!r} (/dev/shm/{name}): "
                                     f"is its owner running?") from None
@@ -258,7 +195,7 @@ class _Segment:
         return cls(shm, layout)
 
     @staticmethod
-    def _read_layout(shm: _Shm) -> _Layout:
+    def _read_layout(shm: Shm) -> _Layout:
         if shm.size < _HEADER_BYTES:
             raise ValueError(f"shared memory {shm.name!r}: {shm.size} bytes, too small for a "
                              f"rotation ring header ({_HEADER_BYTES} bytes)")
@@ -385,10 +322,10 @@ class RotationRing(_Handle):
         _check_count("max_keypoints", max_keypoints, 0, 4096)
         layout = _Layout(slots, max_segments, max_keypoints)
         try:
-            shm = _Shm(name, create=True, size=layout.total)
+            shm = Shm(name, create=True, size=layout.total)
         except FileExistsError:
             _remove_stale(name)
-            shm = _Shm(name, create=True, size=layout.total)
+            shm = Shm(name, create=True, size=layout.total)
         head = shm.buf[:_HEADER_BYTES].cast("q")
         values = {_H_VERSION: _VERSION, _H_SLOTS: slots, _H_MAX_SEG: max_segments,
                   _H_MAX_KP: max_keypoints, _H_SLOT_SIZE: layout.slot_size,
@@ -406,7 +343,7 @@ class RotationRing(_Handle):
         if self._state is RingState.OPEN:
             atexit.unregister(self.close)
             if os.getpid() == self._pid:
-                _shm_unlink(self._name)
+                shm_unlink(self._name)
                 _OWNED.discard(self._name)
         super().close()
 
@@ -414,30 +351,6 @@ class RotationRing(_Handle):
 def _remove_stale(name: str) -> None:
     remove_stale_segment(name, what="rotation ring", magic=_MAGIC, header_bytes=_HEADER_BYTES,
                          magic_word=_H_MAGIC, owner_word=_H_OWNER)
-
-
-def remove_stale_segment(name: str, *, what: str, magic: int, header_bytes: int, magic_word: int,
-                         owner_word: int) -> None:
-    """Unlink the shared-memory segment ``name`` unless the owner recorded in its header (int64
-    word ``owner_word``, valid when word ``magic_word`` holds ``magic``) is alive."""
-    try:
-        shm = _Shm(name)
-    except FileNotFoundError:
-        return
-    except ValueError:  # empty: its creator died before sizing it
-        _shm_unlink(name)
-        return
-    owner = 0
-    if shm.size >= header_bytes:
-        head = shm.buf[:header_bytes].cast("q")
-        if head[magic_word] == magic:
-            owner = head[owner_word]
-        head.release()
-    shm.close()
-    if owner != os.getpid() and _alive(owner):
-        raise FileExistsError(f"{what} {name!r} belongs to a running owner (pid {owner}): "
-                              f"use another instance name, or stop that process")
-    _shm_unlink(name)
 
 
 class RingWriter(_Handle):
@@ -460,7 +373,7 @@ class RingWriter(_Handle):
         """Attach as the ring's writer; ``RuntimeError`` if another live process is one."""
         seg = _Segment.attach(name)
         writer: int = seg.q[_H_WRITER]
-        if writer != os.getpid() and _alive(writer):
+        if writer != os.getpid() and pid_alive(writer):
             seg.close()
             raise RuntimeError(f"rotation ring {name!r} already has a writer (pid {writer}); "
                                f"a ring has a single producer")

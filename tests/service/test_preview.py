@@ -31,7 +31,7 @@ from service.server.protocol import decode_frame, encode_frame
 from service.server.settings import Settings, settings_from
 from service.shm import preview as pv
 from service.shm.preview import PreviewImage, PreviewReader, PreviewSlot, PreviewWriter, preview_name
-from service.shm.ring_buffer import _Shm, _shm_unlink
+from service.shm.segments import Shm, shm_unlink
 from service.store import Role, SqliteStore
 from tests.service.serving import running
 from tests.service.test_landmark_rig import stick_figure
@@ -163,7 +163,7 @@ def test_a_stale_slot_is_replaced_and_names_are_checked() -> None:
     inst = instance()
     name = preview_name(inst)
     assert name == f"jointangles-{inst}-preview"
-    junk = _Shm(name, create=True, size=4096)  # left by a crash: no owner in it
+    junk = Shm(name, create=True, size=4096)  # left by a crash: no owner in it
     junk.close()
     try:
         with PreviewSlot.create(inst) as slot:
@@ -171,7 +171,7 @@ def test_a_stale_slot_is_replaced_and_names_are_checked() -> None:
             with pytest.raises(FileExistsError, match="already open in this process"):
                 PreviewSlot.create(inst)
     finally:
-        _shm_unlink(name)
+        shm_unlink(name)
     assert not in_shm(name)
     with pytest.raises(ValueError, match="instance"):
         preview_name("Bad_Name")

@@ -21,6 +21,7 @@ import pytest
 from service.frames import RotationFrame, StreamInfo
 from service.shm import ring_buffer as rb
 from service.shm.ring_buffer import RingReader, RingState, RingWriter, RotationRing, ring_name
+from service.shm.segments import Shm, shm_unlink
 
 SHM = Path("/dev/shm")
 ROOT = Path(__file__).resolve().parents[2]
@@ -45,7 +46,7 @@ def instance() -> Iterator[Callable[[], str]]:
     yield make
     left = [ring_name(i) for i in made if (SHM / ring_name(i)).exists()]
     for name in left:
-        rb._shm_unlink(name)
+        shm_unlink(name)
     assert not left, f"left in /dev/shm: {left}"
 
 
@@ -228,16 +229,16 @@ def test_bad_layouts_and_attach_errors(instance: Callable[[], str]) -> None:
 
 def test_wrong_magic_and_version(instance: Callable[[], str]) -> None:
     name = ring_name(instance())
-    junk = rb._Shm(name, create=True, size=4096)
+    junk = Shm(name, create=True, size=4096)
     try:
         junk.buf[:8] = b"NOTARING"
         with pytest.raises(ValueError, match="not a jointangles rotation ring: magic b'NOTARING'"):
             RingReader.attach(name)
     finally:
         junk.close()
-        rb._shm_unlink(name)
+        shm_unlink(name)
     with RotationRing.create(instance()) as ring:
-        raw = rb._Shm(ring.name)  # the bare segment, without the ring's checks
+        raw = Shm(ring.name)  # the bare segment, without the ring's checks
         raw.buf[8:16] = (99).to_bytes(8, "little")
         with pytest.raises(ValueError, match="layout version 99, this code reads version 1"):
             RingWriter.attach(ring.name)
@@ -352,7 +353,7 @@ def test_killed_writer_leaves_the_ring_usable(instance: Callable[[], str]) -> No
         latest = r.latest()
         assert latest is not None and latest.index == count - 1 and consistent(latest)
         # as if killed mid-write: the slot it was writing keeps an odd lock
-        raw = rb._Shm(ring.name)
+        raw = Shm(ring.name)
         lock_at = rb._SLOTS_OFFSET + (count % 8) * rb._Layout(8, 128, 128).slot_size
         lock = raw.buf[lock_at:lock_at + 8].cast("q")
         lock[0] |= 1
