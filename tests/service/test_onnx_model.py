@@ -15,15 +15,9 @@ import pytest
 from core.rotations import inspect_rotations
 from core.tables import load_skeleton, load_table
 from service.capture.estimators.base import Estimator, EstimatorError
-from service.capture.estimators.onnx.estimator import (
-    InputSpec,
-    Normalisation,
-    OnnxEstimator,
-    choose_providers,
-    load_manifest,
-    parse_manifest,
-    preprocess,
-)
+from service.capture.estimators.onnx.estimator import OnnxEstimator, choose_providers
+from service.capture.estimators.onnx.manifest import InputSpec, Normalisation, load_manifest, parse_manifest
+from service.capture.estimators.onnx.preprocess import preprocess
 from service.frames import ImageFrame
 from tests.service.onnx_test_models import (
     SOMA_TABLE_SEGMENTS,
