@@ -39,7 +39,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output file: .mot (OpenSim) or .csv")
     p.add_argument("--no-filter", action="store_true", help="write unfiltered angles")
     p.add_argument("--filter", choices=("butterworth", "one_euro", "none"), default="butterworth")
-    p.add_argument("--cutoff", type=float, default=6.0, help="Butterworth cut-off in Hz (default 6)")
+    p.add_argument("--cutoff-hz", "--cutoff", dest="cutoff", type=float, default=6.0,
+                   help="Butterworth cut-off in Hz (default 6)")
     p.add_argument("--up", type=_vector, help="world up axis x,y,z (default: recording, then skeleton)")
     p.add_argument("--min-speed", type=float, default=0.3,
                    help="walking speed (m/s) below which pelvis_rotation is undefined (default 0.3)")

@@ -67,7 +67,8 @@ def parser() -> argparse.ArgumentParser:
                       help="'mediapipe' (default, CPU) or 'onnx:MANIFEST.json'")
     proc.add_argument("--table", help="calibration table (default: the estimator's own)")
     proc.add_argument("--filter", choices=("butterworth", "one_euro", "none"), default="butterworth")
-    proc.add_argument("--cutoff", type=float, default=6.0, help="Butterworth cut-off in Hz (default 6)")
+    proc.add_argument("--cutoff-hz", "--cutoff", dest="cutoff", type=float, default=6.0,
+                      help="Butterworth cut-off in Hz (default 6)")
     proc.add_argument("--max-frames", type=int, help="stop after this many frames")
     proc.add_argument("--quiet", action="store_true", help="print nothing on success")
     return p

@@ -99,7 +99,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimator", help="mediapipe (default) or onnx:MANIFEST.json")
     p.add_argument("--table", help="calibration table overriding the estimator's own")
     p.add_argument("--filter", choices=("butterworth", "one_euro", "none"), help="live filter")
-    p.add_argument("--cutoff-hz", type=float, help="Butterworth cut-off (default 6)")
+    p.add_argument("--cutoff-hz", "--cutoff", type=float, help="Butterworth cut-off in Hz (default 6)")
     p.add_argument("--data-dir", type=Path, help="database and exports (default ./data)")
     p.add_argument("--no-auth", action="store_true", default=None,
                    help="development only: no API keys; refused unless bound to loopback")
