@@ -4,27 +4,39 @@
   by the store (hashed at rest) and carry one role; roles are ordered only where the brief says
   so: ``admin`` may do everything, ``clinician`` reads sessions and streams, ``device`` ingests,
   runs the camera and starts/stops sessions. A device may also read the sessions it created
-  itself (``service.server.sessions.routes.may_read_session``), so that a kiosk can show what it recorded.
+  itself (``service.server.sessions.rules.may_read_session``), so that a kiosk can show what it recorded.
 - Browsers cannot set headers on a WebSocket: they get a short-lived single-use *ticket* from
   ``POST /api/tickets`` (authenticated) and open ``/ws/...?ticket=...``. A ticket is bound to
   one path and the caller's role and expires after ``TICKET_TTL_S``.
 - Every WebSocket's ``Origin`` is checked against the allow-list before ``accept()``; closing
   before accepting answers the handshake with HTTP 403.
+- A patient's *invite* (``?invite=``, WebSockets only) acts as a ``device`` bound to its session.
 - ``no_auth`` (development, loopback only) lets every request act as ``admin``.
+
+``resolve_access`` is the one place a key, a ticket or an invite becomes an ``Access``;
+``requires`` (REST), ``key_access`` and ``websocket_access`` are its callers' front doors. Keys
+reach REST routes through FastAPI security schemes, so the OpenAPI schema declares them.
 """
 
 from __future__ import annotations
 
+import asyncio
 import secrets
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal, Protocol
 
-from fastapi import Depends, Header, HTTPException, Request
+from fastapi import Depends, HTTPException, Security, WebSocket
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from starlette.requests import HTTPConnection
 
-__all__ = ["ROLES", "Access", "KeyVerifier", "Role", "TicketBook", "access_from", "allowed", "key_id",
-           "origin_allowed", "requires"]
+from service.server.runtime import Runtime, RuntimeDep
+from service.store import InviteScope
+
+__all__ = ["ROLES", "Access", "KeyDep", "KeyVerifier", "Role", "TicketBook", "allowed", "connection_key",
+           "header_key", "key_access", "key_id", "origin_allowed", "requires", "resolve_access",
+           "websocket_access"]
 
 Role = Literal["device", "clinician", "admin"]
 ROLES: tuple[Role, ...] = ("device", "clinician", "admin")
@@ -47,6 +59,8 @@ def allowed(role: Role | None, action: str) -> bool:
 
 
 class KeyVerifier(Protocol):
+    """Turns an API key into its role (None: not a valid key)."""
+
     def verify_key(self, key: str) -> Role | None: ...
 
 
@@ -102,41 +116,72 @@ def origin_allowed(origin: str | None, allowed_origins: Iterable[str]) -> bool:
     return origin is None or origin in set(allowed_origins)
 
 
-def _key_from(authorization: str | None, x_api_key: str | None) -> str | None:
-    if authorization and authorization.lower().startswith("bearer "):
-        return authorization[7:].strip()
-    return x_api_key
-
-
 def key_id(key: str) -> str:
     """The public part of a key for the audit log (``jak_<id>_<secret>`` -> ``<id>``), never the secret."""
     parts = key.split("_")
     return parts[1] if len(parts) >= 3 else "unknown"
 
 
-def access_from(rt: Any, authorization: str | None, x_api_key: str | None) -> Access | None:
-    """The caller's access from its key headers (``rt``: the app's runtime), or None."""
+def resolve_access(rt: Runtime, *, key: str | None = None, ticket: str | None = None, path: str = "",
+                   invite: str | None = None,
+                   invite_scope: InviteScope = InviteScope.STREAM) -> Access | None:
+    """The caller's ``Access``, or None: from an ``invite`` (checked for ``invite_scope``) if one
+    is given, else a ``ticket`` (spent, and valid only for ``path``), else an API ``key`` (or
+    anyone, as admin, with ``no_auth``). The first credential given decides; others are ignored.
+    May query the store: call it from a thread in async code."""
+    if invite:
+        found = rt.store.verify_invite(invite, scope=invite_scope)
+        return None if found is None else Access(role="device", actor=f"invite:{found.id}",
+                                                 session_id=found.session_id)
+    if ticket:
+        return rt.tickets.redeem(ticket, path)
     if rt.settings.no_auth:
         return Access(role="admin", actor="no-auth")
-    key = _key_from(authorization, x_api_key)
     if not key:
         return None
-    role: Role | None = rt.keys.verify_key(key)
+    role = rt.keys.verify_key(key)
     return None if role is None else Access(role=role, actor=f"key:{key_id(key)}")
 
 
+_BEARER = HTTPBearer(auto_error=False, description="an API key: `Authorization: Bearer <key>`")
+_API_KEY = APIKeyHeader(name="X-API-Key", auto_error=False, description="an API key (instead of Bearer)")
+
+
+def _key(bearer: HTTPAuthorizationCredentials | None, api_key: str | None) -> str | None:
+    return bearer.credentials.strip() if bearer is not None else api_key
+
+
+async def connection_key(conn: HTTPConnection) -> str | None:
+    """The API key of an HTTP request or WebSocket handshake: ``Authorization: Bearer``, else
+    ``X-API-Key`` (the security schemes' own parsing, so every route reads keys alike)."""
+    return _key(await _BEARER(conn), await _API_KEY(conn))
+
+
+def header_key(bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_BEARER)],
+               api_key: Annotated[str | None, Security(_API_KEY)]) -> str | None:
+    """A FastAPI dependency: the request's API key, as ``connection_key`` (declared in OpenAPI)."""
+    return _key(bearer, api_key)
+
+
+KeyDep = Annotated[str | None, Depends(header_key)]
+
+
+def key_access(rt: RuntimeDep, key: KeyDep) -> Access | None:
+    """A FastAPI dependency: the caller's access by its key headers, or None (no valid key)."""
+    return resolve_access(rt, key=key)
+
+
 def requires(action: str | None) -> Any:
-    """A FastAPI dependency: the caller's ``Access`` if its role may ``action`` (else 401/403).
+    """A FastAPI dependency: the caller's ``Access`` if its role may ``action`` (401 without a
+    valid key, 403 for a role that may not).
 
     ``action`` None: any valid key; the route decides what its caller may do (for example
-    ``service.server.sessions.routes.may_read_session``).
+    ``service.server.sessions.rules.may_read_session``).
     """
     if action is not None and action not in PERMISSIONS:
         raise ValueError(f"requires: unknown action {action!r}; expected one of {sorted(PERMISSIONS)}")
 
-    def dependency(request: Request, authorization: Annotated[str | None, Header()] = None,
-                   x_api_key: Annotated[str | None, Header()] = None) -> Access:
-        access = access_from(request.app.state.runtime, authorization, x_api_key)
+    def dependency(access: Annotated[Access | None, Depends(key_access)]) -> Access:
         if access is None:
             raise HTTPException(401, "an API key is required (Authorization: Bearer <key>)")
         if action is not None and not allowed(access.role, action):
@@ -144,3 +189,36 @@ def requires(action: str | None) -> Any:
         return access
 
     return Depends(dependency)
+
+
+async def websocket_access(rt: Runtime, websocket: WebSocket, ticket: str | None, action: str, *,
+                           session_id: str | None = None,
+                           may_watch: Callable[[Access, str], bool] | None = None) -> Access | None:
+    """The caller of a WebSocket that wants to ``action``, or None after closing it (HTTP 403
+    before accept): the Origin check, then an invite (``?invite=``), a ticket or a key.
+
+    An invite allows sending (ingest, camera) to its own session and watching only
+    ``session_id``'s stream when it is the invite's session. ``may_watch(access, session_id)``
+    (from a thread) may let a role that may not ``read_streams`` watch that one session's stream.
+    """
+    if not origin_allowed(websocket.headers.get("origin"), rt.settings.origins):
+        await websocket.close(code=1008, reason="origin not allowed")
+        return None
+    watching = action == "read_streams"
+    invite = websocket.query_params.get("invite")
+    if invite:
+        scope = InviteScope.STREAM if watching else InviteScope.INGEST
+        access = await asyncio.to_thread(resolve_access, rt, invite=invite, invite_scope=scope)
+        # sending (ingest, camera) goes to the invite's own session; watching must be of it
+        if access is None or (watching and access.session_id != session_id):
+            await websocket.close(code=1008, reason="the invite is not valid for this stream")
+            return None
+        return access
+    key = None if ticket else await connection_key(websocket)
+    access = await asyncio.to_thread(resolve_access, rt, key=key, ticket=ticket, path=websocket.url.path)
+    if access is None or not (allowed(access.role, action) or (
+            watching and session_id is not None and may_watch is not None
+            and await asyncio.to_thread(may_watch, access, session_id))):
+        await websocket.close(code=1008, reason="a valid ticket or API key is required")
+        return None
+    return access

@@ -6,6 +6,7 @@ client drains its queue; a send that stays blocked for ``max_block_s`` (the clie
 reading), or a client that dropped more than ``max_drop_ratio`` of the last ``drop_window``
 frames, is closed with 1013 (try again later) and may reconnect. Healthy clients are never
 delayed by a slow one: nothing is shared between senders but the already-encoded bytes.
+``websocket_send`` is the one ``send`` a WebSocket endpoint gives ``send_loop``.
 """
 
 from __future__ import annotations
@@ -13,14 +14,33 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections import deque
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from service.server.protocol import EncodedFrame, Format
 
-__all__ = ["Broadcaster", "ClientStats", "Subscriber"]
+__all__ = ["Broadcaster", "ClientStats", "Send", "Subscriber", "websocket_send"]
 
 CLOSE_TRY_AGAIN = 1013
+Send = Callable[[bytes | str], Awaitable[None]]
+
+
+class _Socket(Protocol):
+    async def send_bytes(self, data: bytes) -> None: ...
+    async def send_text(self, data: str) -> None: ...
+
+
+def websocket_send(websocket: _Socket) -> Send:
+    """``send(message)`` for ``websocket``: bytes as a binary message, text as a text message."""
+
+    async def send(message: bytes | str) -> None:
+        if isinstance(message, bytes):
+            await websocket.send_bytes(message)
+        else:
+            await websocket.send_text(message)
+
+    return send
 
 
 @dataclass(slots=True)
@@ -103,7 +123,7 @@ class Broadcaster:
         recent = sub.stats.recent
         return len(recent) >= self.drop_window and sum(recent) > self.max_drop_ratio * len(recent)
 
-    async def send_loop(self, sub: Subscriber, send: Any) -> None:
+    async def send_loop(self, sub: Subscriber, send: Send) -> None:
         """Send ``sub``'s queue through ``send(message)`` until cancelled or the client is too slow.
 
         Returns with ``sub.closed_reason`` set when the client must be closed with 1013.

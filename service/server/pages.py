@@ -9,6 +9,9 @@ Everything a page loads comes from this app (the kiosk may be offline; nothing f
   committed). ``VENDORED`` names the folder served for each; nothing else of node_modules is.
 - ``GET /api/whoami``: the caller's role, so a page knows whether to ask for a key.
 
+``router`` holds the routes; ``serve_files(app)`` adds what a router cannot carry: the static
+mounts and the middleware that sets the security headers on everything but the API.
+
 Pages carry no patient data: they fetch it with the user's key (REST) or a ticket (WebSocket).
 A Content-Security-Policy of ``'self'`` only keeps a page from loading anything elsewhere.
 """
@@ -19,13 +22,14 @@ import mimetypes
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import FastAPI, HTTPException, Request, Response
+from fastapi import APIRouter, FastAPI, HTTPException, Request, Response
 from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from service.server.access import Access, requires
+from service.server.runtime import RuntimeDep
 
-__all__ = ["PAGES", "VENDORED", "WEB", "add_page_routes", "vendor_missing"]
+__all__ = ["PAGES", "VENDORED", "WEB", "router", "serve_files", "vendor_missing"]
 
 WEB = Path(__file__).with_name("ui")
 PAGES = ("live", "kiosk", "sessions")
@@ -60,8 +64,23 @@ def vendor_missing() -> list[str]:
     return [VENDORED[n][0] for n in VENDORED if not _vendor_dir(n).is_dir()]
 
 
-def add_page_routes(app: FastAPI) -> None:
-    """Register the pages, ``/static``, ``/vendor/*`` and ``/api/whoami`` on ``app``."""
+router = APIRouter()
+
+
+@router.get("/", include_in_schema=False)
+def index() -> FileResponse:
+    return FileResponse(WEB / "pages" / "index.html")
+
+
+@router.get("/api/whoami", tags=["auth"])
+def whoami(rt: RuntimeDep, access: Annotated[Access, requires("write_sessions")]) -> dict[str, Any]:
+    """The caller's role (a page asks for a key when this answers 401)."""
+    return {"role": access.role, "actor": access.actor, "auth": not rt.settings.no_auth,
+            "vendor_missing": vendor_missing()}
+
+
+def serve_files(app: FastAPI) -> None:
+    """Mount ``/static`` and ``/vendor/*`` on ``app`` and add the security-header middleware."""
 
     @app.middleware("http")
     async def security_headers(request: Request, call_next: Any) -> Response:
@@ -72,14 +91,6 @@ def add_page_routes(app: FastAPI) -> None:
                 response.headers.setdefault(k, v)
         return response
 
-    @app.get("/", include_in_schema=False)
-    def index() -> FileResponse:
-        return FileResponse(WEB / "pages" / "index.html")
-
-    for page in PAGES:
-        app.add_api_route(f"/{page}", _page_handler(page), methods=["GET"], include_in_schema=False)
-        app.add_api_route(f"/{page}.html", _redirect(page), methods=["GET"], include_in_schema=False)
-
     app.mount("/static", StaticFiles(directory=WEB / "static"), name="static")
     for name in VENDORED:
         folder = _vendor_dir(name)
@@ -88,13 +99,6 @@ def add_page_routes(app: FastAPI) -> None:
         else:
             app.add_api_route(f"/vendor/{name}/{{rest:path}}", _not_installed(name), methods=["GET"],
                               include_in_schema=False)
-
-    @app.get("/api/whoami", tags=["auth"])
-    def whoami(request: Request, access: Annotated[Access, requires("write_sessions")]) -> dict[str, Any]:
-        """The caller's role (a page asks for a key when this answers 401)."""
-        rt = request.app.state.runtime
-        return {"role": access.role, "actor": access.actor, "auth": not rt.settings.no_auth,
-                "vendor_missing": vendor_missing()}
 
 
 def _page_handler(page: str) -> Any:
@@ -117,3 +121,8 @@ def _not_installed(name: str) -> Any:
                                  "run scripts/setup (it runs npm ci in service/server/ui)")
     handler.__name__ = f"vendor_missing_{name.replace('-', '_')}"
     return handler
+
+
+for _page in PAGES:
+    router.add_api_route(f"/{_page}", _page_handler(_page), methods=["GET"], include_in_schema=False)
+    router.add_api_route(f"/{_page}.html", _redirect(_page), methods=["GET"], include_in_schema=False)

@@ -17,18 +17,16 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import AsyncIterator
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from fastapi import FastAPI, HTTPException, Request
+from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import Response, StreamingResponse
 
-from service.server.access import access_from, allowed
+from service.server.access import KeyDep, allowed, resolve_access
+from service.server.runtime import Runtime, RuntimeDep
 from service.shm.preview import PreviewImage, PreviewReader
 
-if TYPE_CHECKING:
-    from service.server.app import Runtime
-
-__all__ = ["BOUNDARY", "MJPEG_PATH", "POLL_HZ", "SNAPSHOT_PATH", "add_preview_routes"]
+__all__ = ["BOUNDARY", "MJPEG_PATH", "POLL_HZ", "SNAPSHOT_PATH", "router"]
 
 MJPEG_PATH = "/api/preview.mjpg"
 SNAPSHOT_PATH = "/api/preview.jpg"
@@ -38,37 +36,40 @@ SNAPSHOT_WAIT_S = 2.0  # how long /api/preview.jpg waits for a first image
 NO_STORE = {"Cache-Control": "no-store", "X-Content-Type-Options": "nosniff"}
 _JPEG: dict[str, Any] = {"content": {"image/jpeg": {}}, "description": "the newest image"}
 
-
-def add_preview_routes(app: FastAPI, rt: Runtime) -> None:
-    @app.get(MJPEG_PATH, tags=["streams"], response_class=StreamingResponse,
-             responses={200: {"content": {f"multipart/x-mixed-replace; boundary={BOUNDARY}": {}},
-                              "description": "one JPEG part per new image"}})
-    async def preview_mjpeg(request: Request, ticket: str | None = None) -> StreamingResponse:
-        """The server camera's preview as MJPEG (only with ``--preview``; clinician, admin).
-        Browsers: ``<img src="/api/preview.mjpg?ticket=...">`` with a ticket for this path."""
-        reader = _reader(rt, request, ticket)
-        return StreamingResponse(_parts(reader), headers=NO_STORE,
-                                 media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}")
-
-    @app.get(SNAPSHOT_PATH, tags=["streams"], response_class=Response, responses={200: _JPEG})
-    async def preview_snapshot(request: Request, ticket: str | None = None) -> Response:
-        """The newest preview image as one JPEG (only with ``--preview``; clinician, admin)."""
-        reader = _reader(rt, request, ticket)
-        try:
-            image = await _first(reader, SNAPSHOT_WAIT_S)
-        finally:
-            reader.close()
-        if image is None:
-            raise HTTPException(503, "no preview image yet: the worker has not estimated a frame",
-                                headers={"Retry-After": "1"})
-        return Response(image.jpeg, media_type="image/jpeg",
-                        headers={**NO_STORE, "X-Capture-Time": repr(image.t)})
+router = APIRouter(tags=["streams"])
 
 
-def _reader(rt: Runtime, request: Request, ticket: str | None) -> PreviewReader:
+@router.get(MJPEG_PATH, response_class=StreamingResponse,
+            responses={200: {"content": {f"multipart/x-mixed-replace; boundary={BOUNDARY}": {}},
+                             "description": "one JPEG part per new image"}})
+async def preview_mjpeg(request: Request, rt: RuntimeDep, key: KeyDep,
+                        ticket: str | None = None) -> StreamingResponse:
+    """The server camera's preview as MJPEG (only with ``--preview``; clinician, admin).
+    Browsers: ``<img src="/api/preview.mjpg?ticket=...">`` with a ticket for this path."""
+    reader = await _reader(rt, request, key, ticket)
+    return StreamingResponse(_parts(reader), headers=NO_STORE,
+                             media_type=f"multipart/x-mixed-replace; boundary={BOUNDARY}")
+
+
+@router.get(SNAPSHOT_PATH, response_class=Response, responses={200: _JPEG})
+async def preview_snapshot(request: Request, rt: RuntimeDep, key: KeyDep,
+                           ticket: str | None = None) -> Response:
+    """The newest preview image as one JPEG (only with ``--preview``; clinician, admin)."""
+    reader = await _reader(rt, request, key, ticket)
+    try:
+        image = await _first(reader, SNAPSHOT_WAIT_S)
+    finally:
+        reader.close()
+    if image is None:
+        raise HTTPException(503, "no preview image yet: the worker has not estimated a frame",
+                            headers={"Retry-After": "1"})
+    return Response(image.jpeg, media_type="image/jpeg",
+                    headers={**NO_STORE, "X-Capture-Time": repr(image.t)})
+
+
+async def _reader(rt: Runtime, request: Request, key: str | None, ticket: str | None) -> PreviewReader:
     """Check access (401/403), then that the preview is on (404); a reader of the slot."""
-    access = rt.tickets.redeem(ticket, request.url.path) if ticket else access_from(
-        rt, request.headers.get("authorization"), request.headers.get("x-api-key"))
+    access = await asyncio.to_thread(resolve_access, rt, key=key, ticket=ticket, path=request.url.path)
     if access is None:
         raise HTTPException(401, "a valid ticket (?ticket=, from POST /api/tickets for this path) "
                                  "or an API key (Authorization: Bearer <key>) is required")

@@ -45,13 +45,13 @@ from core.rig.landmark_rig import LANDMARKS, SEGMENTS, rig_confidence, rig_rotat
 from core.rotations import inspect_rotations, orthonormalize
 from core.tables import SchemaError, Table, load_table, shipped_skeletons, shipped_tables
 from service.frames import RotationFrame, StreamInfo
-from service.server.access import Access
+from service.server.access import Access, websocket_access
 from service.server.broadcast import CLOSE_TRY_AGAIN, Broadcaster, Subscriber
 from service.server.live import LiveStream, StreamExtractor
 from service.server.protocol import PROTOCOL_VERSION, hello_message
 
 if TYPE_CHECKING:
-    from service.server.app import Runtime
+    from service.server.runtime import Runtime
 
 __all__ = [
     "CLOSE_POLICY",
@@ -734,21 +734,20 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
 # -- wiring ----------------------------------------------------------------------------------
 def add_ingest_routes(app: FastAPI, runtime: Runtime, *, config: IngestConfig | None = None,
                       authorize: Authorize | None = None,
-                      camera_estimator: Callable[[], Any] | None = None) -> IngestHub:
+                      camera_estimator: str | None = None) -> IngestHub:
     """Register ``WS /ws/ingest`` and ``WS /ws/camera`` on ``app``; the hub is ``app.state.ingest``.
 
     ``authorize(websocket, ticket, action)`` returns the caller's ``Access`` or closes the socket
-    and returns None (default: ``service.server.app._ws_access`` with actions "ingest" / "camera"; an
-    invite-aware check can replace it). ``camera_estimator`` builds one estimator per camera
-    connection (default ``MediaPipePoseEstimator``).
+    and returns None (default: ``service.server.access.websocket_access`` with actions "ingest" / "camera"; an
+    invite-aware check can replace it). ``camera_estimator`` is the estimator spec each camera
+    connection's worker process runs (default ``mediapipe``).
     """
     from service.server.ingest.camera import serve_camera
 
     if authorize is None:
-        from service.server.app import _ws_access
 
         async def default_authorize(websocket: WebSocket, ticket: str | None, action: str) -> Access | None:
-            return await _ws_access(runtime, websocket, ticket, action)
+            return await websocket_access(runtime, websocket, ticket, action)
 
         authorize = default_authorize
     hub = IngestHub(runtime, config or IngestConfig(), authorize)

@@ -1,0 +1,33 @@
+"""``GET /health``: liveness, the worker's and the source's state, the streams (no patient data)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter
+
+from service.server.runtime import RuntimeDep
+
+__all__ = ["router"]
+
+router = APIRouter(tags=["service"])
+
+
+@router.get("/health")
+def health(rt: RuntimeDep) -> dict[str, Any]:
+    """Liveness, worker and source state (no patient data)."""
+    sup = rt.supervisor
+    h = None if sup is None else sup.health()
+    report = None if h is None else h.report
+    source = None if report is None or report.source is None else report.source
+    ok = h is not None and h.state.value in ("running", "ended")
+    return {
+        "status": "ok" if ok else "degraded",
+        "worker": None if h is None else {"state": h.state.value, "restarts": h.restarts,
+                                          "last_error": h.last_error, "pid": h.pid},
+        "source": None if source is None else {
+            "state": source.state.value, "last_error": source.last_error,
+            "since_last_frame_s": source.since_last_frame},
+        "streams": {sid: {"frames": s.frames_in, "clients": len(s.broadcaster.subscribers)}
+                    for sid, s in rt.streams.items()},
+    }

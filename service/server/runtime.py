@@ -1,0 +1,66 @@
+"""What the running server holds (``Runtime``, on ``app.state.runtime``) and how handlers reach it.
+
+A handler asks for the runtime with ``rt: RuntimeDep`` (``Depends(get_runtime)``); it takes an
+``HTTPConnection``, so HTTP and WebSocket routes use the same dependency and nothing imports
+``service.server.app``. ``StoreKeys`` verifies API keys against the store (salted hashes).
+"""
+
+from __future__ import annotations
+
+import asyncio
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Annotated, Any
+
+from fastapi import Depends
+from starlette.requests import HTTPConnection
+
+from service.capture.worker import WorkerConfig
+from service.server.live import LiveStream
+from service.server.settings import Settings
+from service.store import Store
+
+if TYPE_CHECKING:  # access.py imports this module; these names are only types here
+    from service.capture.supervisor import WorkerSupervisor
+    from service.server.access import KeyVerifier, Role, TicketBook
+    from service.server.sessions.recording import ActiveRecording
+
+__all__ = ["LIVE_STREAM", "Runtime", "RuntimeDep", "StoreKeys", "get_runtime"]
+
+LIVE_STREAM = "live"  # the id of the service's own source
+
+
+class StoreKeys:
+    """API keys as the store holds them (salted hashes); the audit actor is the key's id."""
+
+    def __init__(self, store: Store) -> None:
+        self.store = store
+
+    def verify_key(self, key: str) -> Role | None:
+        record = self.store.verify_api_key(key)
+        return None if record is None else record.role.value
+
+
+@dataclass
+class Runtime:
+    """What the lifespan starts and the routes share: settings, store, keys, tickets, the live
+    streams (by id; ``LIVE_STREAM`` is the service's own source), active recordings (by session id).
+    ``create_app`` builds it; the lifespan fills ``supervisor``, ``streams`` and ``tasks``."""
+
+    settings: Settings
+    source: WorkerConfig
+    store: Store
+    keys: KeyVerifier
+    tickets: TicketBook
+    recordings: dict[str, ActiveRecording] = field(default_factory=dict)
+    supervisor: WorkerSupervisor | None = None
+    streams: dict[str, LiveStream] = field(default_factory=dict)
+    tasks: list[asyncio.Task[Any]] = field(default_factory=list)
+
+
+def get_runtime(conn: HTTPConnection) -> Runtime:
+    """The app's runtime (a FastAPI dependency for HTTP and WebSocket routes alike)."""
+    runtime: Runtime = conn.app.state.runtime
+    return runtime
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]

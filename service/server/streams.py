@@ -1,0 +1,101 @@
+"""The live streams' routes: ``GET /api/streams`` and the viewers' WebSockets ``/ws/live``,
+``/ws/streams/{id}`` and ``/ws/sessions/{id}`` (docs/protocol.md is the wire reference).
+
+A viewer is one ``Subscriber`` of its stream's broadcaster: it is greeted with the stream's
+hello, then sent each frame (latest wins); it is closed with 1013 when too slow, and with 1001
+and the reason when the stream ends.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from typing import Annotated, Any
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+
+from service.server.access import Access, requires, websocket_access
+from service.server.broadcast import CLOSE_TRY_AGAIN, Broadcaster, websocket_send
+from service.server.protocol import Format
+from service.server.runtime import LIVE_STREAM, Runtime, RuntimeDep
+from service.server.sessions.rules import may_watch_session
+
+__all__ = ["router"]
+
+router = APIRouter(tags=["streams"])
+
+
+@router.get("/api/streams")
+def streams(rt: RuntimeDep, _: Annotated[Access, requires("read_streams")]) -> list[dict[str, Any]]:
+    """What is live: id, frames so far, clients, rate, the hello of each."""
+    return [{"id": sid, "frames": s.frames_in, "clients": len(s.broadcaster.subscribers),
+             "rate_hz": s.nominal_rate_hz, "ready": s.hello is not None}
+            for sid, s in rt.streams.items()]
+
+
+@router.websocket("/ws/live")
+async def ws_live(websocket: WebSocket, rt: RuntimeDep, format: Format = "msgpack",
+                  ticket: str | None = None) -> None:
+    await _serve_stream(rt, websocket, LIVE_STREAM, format, ticket)
+
+
+@router.websocket("/ws/streams/{stream_id}")
+async def ws_stream(websocket: WebSocket, rt: RuntimeDep, stream_id: str, format: Format = "msgpack",
+                    ticket: str | None = None) -> None:
+    await _serve_stream(rt, websocket, stream_id, format, ticket)
+
+
+@router.websocket("/ws/sessions/{session_id}")
+async def ws_session(websocket: WebSocket, rt: RuntimeDep, session_id: str, format: Format = "msgpack",
+                     ticket: str | None = None) -> None:
+    """The frames of one recording session while it runs (a patient may use an invite)."""
+    await _serve_stream(rt, websocket, None, format, ticket, session_id=session_id)
+
+
+async def _serve_stream(rt: Runtime, websocket: WebSocket, stream_id: str | None, fmt: Format,
+                        ticket: str | None, *, session_id: str | None = None) -> None:
+    """Serve a live stream's frames; for ``session_id`` the stream that session is recording."""
+
+    def may_watch(access: Access, sid: str) -> bool:  # the device that created the session
+        return may_watch_session(rt.store, access, sid)
+
+    if await websocket_access(rt, websocket, ticket, "read_streams", session_id=session_id,
+                              may_watch=may_watch) is None:
+        return
+    if session_id is not None:
+        active = rt.recordings.get(session_id)
+        stream = None if active is None else active.stream
+        missing = f"session {session_id!r} is not recording"
+    else:
+        stream = rt.streams.get(stream_id or "")
+        missing = f"no live stream {stream_id!r}"
+    if stream is None:
+        await websocket.close(code=1008, reason=missing)
+        return
+    await websocket.accept()
+    sub = stream.broadcaster.subscribe(fmt)
+    if stream.hello is not None:
+        sub.greet(stream.hello)
+    sender = asyncio.create_task(stream.broadcaster.send_loop(sub, websocket_send(websocket)))
+    receiver = asyncio.create_task(_drain_client(websocket))
+    try:
+        done, _ = await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
+        if sender in done and (sub.closed_reason or sub.ended):
+            code, why = (CLOSE_TRY_AGAIN, sub.closed_reason) if sub.closed_reason else (1001, sub.ended)
+            stream.broadcaster.unsubscribe(sub)
+            # a client that stopped reading cannot take the close frame either: do not wait on it
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(websocket.close(code=code, reason=why[:120]), timeout=1.0)
+    finally:
+        stream.broadcaster.unsubscribe(sub)
+        await Broadcaster.cancel(sender)
+        await Broadcaster.cancel(receiver)
+
+
+async def _drain_client(websocket: WebSocket) -> None:
+    """Read (and ignore) what a viewer sends, so its close is noticed."""
+    with contextlib.suppress(WebSocketDisconnect):
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                return
