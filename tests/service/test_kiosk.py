@@ -16,7 +16,7 @@ from websockets.sync.client import connect
 from service.capture.worker import WorkerConfig
 from service.server.access import Access
 from service.server.app import create_app
-from service.server.sessions.routes import CREATED_BY, may_read_session, watched_session
+from service.server.sessions.rules import CREATED_BY, may_read_session, watched_session
 from service.server.settings import Settings
 from service.store import Role, SqliteStore
 from tests.service.serving import running
