@@ -8,12 +8,18 @@ that knows its path (``joints[0] (hip).e1``), so a bad file fails with a message
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 from core.rotations import check_unit_vector
 
-__all__ = ["Field", "SchemaError"]
+__all__ = ["UNIT_ULPS", "Field", "SchemaError"]
+
+#: ``Field.unit_vector`` leaves a vector whose norm is within this of 1 untouched. Dividing by a
+#: norm that rounds to 1 ± 1 ulp would move its last digits on every load, and differently on
+#: machines whose norm rounds differently. One normalisation leaves a norm within 1 ulp of 1.
+UNIT_ULPS = 8 * sys.float_info.epsilon
 
 
 class SchemaError(ValueError):
@@ -116,9 +122,13 @@ class Field:
         return tuple(Field(v, f"{f.path}[{i}]", self.doc).as_num() for i, v in enumerate(f.value))
 
     def unit_vector(self, key: str) -> tuple[float, float, float]:
+        """Three numbers of norm 1 ± 0.002, normalised; a vector already unit to within
+        ``UNIT_ULPS`` is returned as written, so normalising a normalised vector changes nothing."""
         vals = self.numbers(key, 3)
         try:
             unit = check_unit_vector(vals, name=key)
         except ValueError as exc:
             raise self.fail(str(exc).removeprefix(f"{key}: "), key) from None
+        if abs(math.hypot(*vals) - 1.0) <= UNIT_ULPS:
+            return (vals[0], vals[1], vals[2])
         return (float(unit[0]), float(unit[1]), float(unit[2]))

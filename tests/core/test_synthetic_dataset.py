@@ -5,7 +5,10 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from collections.abc import Mapping
+from dataclasses import fields, is_dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -47,6 +50,27 @@ def trials(dataset: SyntheticDataset) -> list[Trial]:
     return load_trials(load_manifest(dataset.manifest))
 
 
+def assert_close(a: Any, b: Any, path: str = "") -> None:
+    """``a`` equals ``b`` field by field, floats to within 1e-12 (relative or absolute): for
+    values computed again on load (normalised axes), which may differ in the last digit."""
+    if is_dataclass(a) and not isinstance(a, type):
+        assert type(a) is type(b), f"{path}: {type(a).__name__} != {type(b).__name__}"
+        for f in fields(a):
+            assert_close(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}")
+    elif isinstance(a, Mapping):
+        assert isinstance(b, Mapping) and list(a) == list(b), f"{path}: keys {list(a)} != {list(b)}"
+        for key in a:
+            assert_close(a[key], b[key], f"{path}[{key!r}]")
+    elif isinstance(a, list | tuple):
+        assert isinstance(b, list | tuple) and len(a) == len(b), f"{path}: {a!r} != {b!r}"
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and not isinstance(b, bool):
+        assert b == pytest.approx(a, rel=1e-12, abs=1e-12), f"{path}: {a!r} != {b!r}"
+    else:
+        assert a == b, f"{path}: {a!r} != {b!r}"
+
+
 def errors(trial: Trial, table: Table, shift: float) -> dict[str, np.ndarray]:
     """Extracted minus reference (at ``t + shift``), per reference channel the table has and
     defines somewhere (pelvis_rotation is undefined unless walking)."""
@@ -61,10 +85,14 @@ def errors(trial: Trial, table: Table, shift: float) -> dict[str, np.ndarray]:
 def test_truth_table_round_trips_through_parse_table(dataset: SyntheticDataset) -> None:
     table, skeleton = make_truth_table(seed=3)
     back = parse_table(json.loads(json.dumps(truth_document(seed=3))), skeleton=skeleton)
-    assert back.joints == table.joints and back.id == table.id == "synth_truth"
+    # loading normalises the axes again: equal to the last few digits, not bit for bit
+    assert_close(back.joints, table.joints)
+    assert back.id == table.id == "synth_truth"
     skel = load_skeleton(dataset.directory / "skeleton.json")
-    assert skel == dataset.skeleton and skel.body_model == "SYNTH" and skel.rest_pose == "from_stream"
-    assert load_table(dataset.directory / "truth.json", skeleton=skel).joints == dataset.truth.joints
+    assert_close(skel, dataset.skeleton)
+    assert skel.body_model == "SYNTH" and skel.rest_pose == "from_stream"
+    assert_close(load_table(dataset.directory / "truth.json", skeleton=skel).joints, dataset.truth.joints)
+    # the same generator on the same seed runs the same operations: bit for bit
     assert make_truth_table(seed=5)[0].joints == dataset.truth.joints
 
 

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import copy
+import itertools
 import json
+import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
+from core.schema import UNIT_ULPS, Field
 from core.tables import (
     SchemaError,
     load_skeleton,
@@ -131,3 +135,52 @@ def test_skeleton_files(tmp_path: Path) -> None:
     path.write_text(json.dumps(doc), encoding="utf-8")
     with pytest.raises(SchemaError, match=r"s\.json: up: expected a unit vector"):
         load_skeleton(path)
+
+
+# -- unit vectors: normalising is idempotent and stable to the last digit ---------------------
+
+
+def unit_of(values: Any) -> tuple[float, float, float]:
+    """``values`` read as a unit vector, as the table and skeleton loaders read ``e1`` or ``up``."""
+    out: tuple[float, float, float] = Field({"e": [float(v) for v in values]}, "t", "t.json").unit_vector("e")
+    return out
+
+
+def random_vectors(n: int, seed: int) -> np.ndarray:
+    """``[n, 3]`` random directions with norms within the loaders' tolerance (1 ± 0.002)."""
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(n, 3))
+    out: np.ndarray = v / np.linalg.norm(v, axis=1, keepdims=True) * rng.uniform(0.999, 1.001, (n, 1))
+    return out
+
+
+def test_normalising_a_normalised_vector_changes_nothing() -> None:
+    for v in random_vectors(2000, seed=0):
+        u = unit_of(v)
+        # the property is that nothing changes: exact equality is the point of the test
+        assert unit_of(u) == u, f"{v.tolist()} -> {u} -> {unit_of(u)}"
+        assert math.hypot(*u) == pytest.approx(1.0, abs=UNIT_ULPS)
+        assert u == pytest.approx(tuple(v / np.linalg.norm(v)), abs=1e-15)
+
+
+def test_a_one_ulp_change_moves_a_unit_vector_by_at_most_a_few_ulp() -> None:
+    for v in random_vectors(300, seed=1):
+        u = np.array(unit_of(v))
+        for k, direction in itertools.product(range(3), (-np.inf, np.inf)):
+            bumped = u.copy()
+            bumped[k] = np.nextafter(u[k], direction)
+            w = np.array(unit_of(bumped))
+            assert np.allclose(w, u, rtol=0.0, atol=4 * UNIT_ULPS)
+            assert unit_of(w) == tuple(w)  # still a fixed point of normalisation
+            away = v.copy()  # and a one-ulp change of a not yet unit input
+            away[k] = np.nextafter(v[k], direction)
+            assert np.allclose(unit_of(away), u, rtol=0.0, atol=4 * UNIT_ULPS)
+
+
+def test_a_skeleton_written_and_read_again_is_unchanged() -> None:
+    doc = copy.deepcopy(SKELETON)
+    for seed, v in enumerate(random_vectors(50, seed=2)):
+        doc["pelvis_forward"] = v.tolist()
+        skel = parse_skeleton(doc, doc=f"soma {seed}")
+        again = parse_skeleton({**doc, "pelvis_forward": list(skel.pelvis_forward)}, doc="written")
+        assert again == skel
