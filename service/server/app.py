@@ -17,7 +17,7 @@ import logging
 from collections.abc import AsyncIterator
 from dataclasses import replace
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Request, WebSocket
 from fastapi.responses import JSONResponse
 
 from service.capture.supervisor import WorkerSupervisor
@@ -25,7 +25,8 @@ from service.capture.worker import WorkerConfig
 from service.server import health, metrics, pages, preview, streams, tickets
 from service.server.access import KeyVerifier, TicketBook
 from service.server.broadcast import Broadcaster
-from service.server.ingest.ingest import add_ingest_routes
+from service.server.ingest import camera, ingest
+from service.server.ingest.link import HubDep, IngestHub
 from service.server.live import LiveStream, StreamExtractor
 from service.server.runtime import LIVE_STREAM, Runtime, StoreKeys
 from service.server.sessions import imports as session_imports
@@ -66,10 +67,17 @@ def create_app(*, settings: Settings, store: Store, source: WorkerConfig,
     app.include_router(session_imports.router)
     app.include_router(pages.router)
     pages.serve_files(app)
-    hub = add_ingest_routes(app, runtime)
+    app.include_router(ingest.router)
+    app.add_api_websocket_route("/ws/camera", _ws_camera)
+    app.state.ingest = hub = IngestHub(runtime)
     hub.on_register = lambda link, stream: invite_stream_started(runtime, store, link.session, stream)
     hub.on_unregister = lambda link, stream: invite_stream_ended(runtime, store, link.session)
     return app
+
+
+async def _ws_camera(websocket: WebSocket, hub: HubDep, ticket: str | None = None) -> None:
+    # until service.server.ingest.camera has its own router
+    await camera.serve_camera(hub, websocket, ticket)
 
 
 async def _start(rt: Runtime) -> None:

@@ -32,7 +32,7 @@ from core.tables import load_table
 from service.capture.worker import WorkerConfig
 from service.server.access import Role
 from service.server.app import create_app
-from service.server.ingest.ingest import IngestConfig, IngestHub
+from service.server.ingest.link import IngestConfig, IngestHub
 from service.server.protocol import decode_frame
 from service.server.settings import Settings
 from service.store import InviteScope, SqliteStore

@@ -34,15 +34,13 @@ from service.capture.push import check_jpeg
 from service.frames import ImageFrame, RotationFrame
 from service.server.access import Access
 from service.server.broadcast import CLOSE_TRY_AGAIN
-from service.server.ingest.ingest import (
+from service.server.ingest.decoders import FrameError, read_time, unpack_map
+from service.server.ingest.hello import HelloError, parse_camera_hello
+from service.server.ingest.link import (
     CLOSE_SERVER_ERROR,
-    FrameError,
-    HelloError,
     IngestHub,
     Outcome,
     link_for,
-    parse_camera_hello,
-    read_time,
     ready_message,
     receive_hello,
     receive_message,
@@ -50,7 +48,6 @@ from service.server.ingest.ingest import (
     reject,
     run_link,
     stream_extractor,
-    unpack_map,
 )
 from service.server.live import LiveStream
 

@@ -1,0 +1,176 @@
+"""Sans-I/O checks of one ingest frame: ``RotationDecoder`` and ``LandmarkDecoder`` turn a msgpack
+message into a ``RotationFrame`` or raise ``FrameError`` with the reason sent back to the client.
+
+Conventions: ``t`` is float64 seconds, finite and increasing; arrays are ``bin`` of little-endian
+float32 (``read_floats``), returned as float64; ``unpack_map``, ``read_time`` and ``read_floats``
+are the pieces the camera's decoder uses too.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+import numpy as np
+from numpy.typing import NDArray
+
+from core.rig.landmark_rig import LANDMARKS, SEGMENTS, rig_confidence, rig_rotations
+from core.rotations import inspect_rotations, orthonormalize
+from service.frames import RotationFrame, StreamInfo
+
+__all__ = ["FrameError", "LandmarkDecoder", "RotationDecoder", "is_number", "read_floats", "read_time",
+           "unpack_map"]
+
+Float = NDArray[np.float64]
+_MAX_REASON = 200  # characters of a client's own "reason" kept
+_LANDMARK_RANGE_M = 10.0  # |world landmark| beyond this is not MediaPipe world metres
+
+
+class FrameError(ValueError):
+    """One frame is refused; the message is the reason sent back to the client."""
+
+
+def is_number(v: object) -> bool:
+    """A JSON number (an int or float, not a bool)."""
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def unpack_map(message: bytes | str, required: tuple[str, ...]) -> dict[str, Any]:
+    """One msgpack message as a map with string keys holding ``required``; ``FrameError`` if not."""
+    if isinstance(message, str):
+        raise FrameError("frame: expected a binary msgpack message, got a text message")
+    try:
+        doc = msgpack.unpackb(message, raw=False)
+    except Exception as exc:  # any decoding failure is the client's, never ours
+        raise FrameError(f"frame: not msgpack ({type(exc).__name__}: {exc})"[:_MAX_REASON]) from None
+    if not isinstance(doc, dict):
+        raise FrameError(f"frame: expected a msgpack map, got {type(doc).__name__}")
+    missing = [k for k in required if k not in doc]
+    if missing:
+        raise FrameError(f"frame: missing key(s) {missing}; a frame has {list(required)}")
+    return doc
+
+
+def read_time(value: object, last: float) -> float:
+    """``t`` as float64 seconds, finite and after ``last``."""
+    if not is_number(value):
+        raise FrameError(f"t: expected seconds as a number, got {type(value).__name__}")
+    t = float(value)  # type: ignore[arg-type]
+    if not math.isfinite(t):
+        raise FrameError(f"t: expected a finite time, got {t}")
+    if not t > last:
+        raise FrameError(f"t: {t:.6f} s is not after the previous frame ({last:.6f} s)")
+    return t
+
+
+def read_floats(value: object, n: int, name: str, shape: str) -> Float:
+    """A ``bin`` of ``n`` little-endian float32, finite, as float64."""
+    if not isinstance(value, bytes):
+        raise FrameError(f"{name}: expected bin of {n} little-endian float32 ({shape}), got "
+                         f"{type(value).__name__}")
+    if len(value) != 4 * n:
+        raise FrameError(f"{name}: expected {4 * n} bytes ({shape} float32), got {len(value)}")
+    arr = np.frombuffer(value, dtype="<f4").astype(np.float64)
+    if not np.isfinite(arr).all():
+        raise FrameError(f"{name}: {int((~np.isfinite(arr)).sum())} non-finite value(s)")
+    return arr
+
+
+def _client_reason(value: object, default: str) -> str:
+    return value[:_MAX_REASON] if isinstance(value, str) and value else default
+
+
+class RotationDecoder:
+    """Validates ``rotations`` frames: ``{"t", "R": bin float32 [J*9], "root": [3] | bin | null}``.
+
+    ``R`` null is a frame with no pose: it goes on as an invalid frame with the client's
+    ``reason``. Near-rotations are re-orthonormalised as the core
+    does (``repaired`` counts the frames).
+    """
+
+    def __init__(self, info: StreamInfo) -> None:
+        self.info = info
+        self.J = len(info.segments)
+        self.last_t = -math.inf
+        self.repaired = 0
+
+    def decode(self, message: bytes | str) -> RotationFrame:
+        doc = unpack_map(message, ("t", "R"))
+        t = read_time(doc["t"], self.last_t)
+        if doc["R"] is None:
+            self.last_t = t
+            return RotationFrame.missing(self.info, t, _client_reason(doc.get("reason"), "no pose (client)"))
+        flat = read_floats(doc["R"], 9 * self.J, "R", f"[{self.J}, 3, 3]")
+        R = flat.reshape(self.J, 3, 3)
+        report = inspect_rotations(R)
+        if report.bad.any():
+            rows = [int(i) for i in np.flatnonzero(report.bad)]
+            more = f" (and {len(rows) - 1} more)" if len(rows) > 1 else ""
+            raise FrameError(f"R: segment {self.info.segments[rows[0]]!r} (row {rows[0]}): "
+                             f"{report.reasons[0]}{more}")
+        if report.near.any():
+            R[report.near] = orthonormalize(R[report.near])
+            self.repaired += 1
+        root = self._root(doc.get("root"))
+        self.last_t = t
+        return RotationFrame(info=self.info, t=t, R=R, root=root)
+
+    @staticmethod
+    def _root(value: object) -> Float | None:
+        if value is None:
+            return None
+        if isinstance(value, bytes):
+            return read_floats(value, 3, "root", "[3]")
+        if isinstance(value, list) and len(value) == 3 and all(is_number(v) for v in value):
+            root = np.array(value, dtype=np.float64)
+            if np.isfinite(root).all():
+                return root
+        raise FrameError(f"root: expected [x, y, z] finite metres, a bin of 3 float32, or null, got "
+                         f"{str(value)[:40]}")
+
+
+class LandmarkDecoder:
+    """Validates ``landmarks`` frames and applies the landmark rig (as the server's camera does).
+
+    ``{"t", "world": bin float32 [33*3] | null, "visibility": bin float32 [33], "image": bin
+    float32 [33*3]}``; ``world`` null is a frame where the client found no person.
+    """
+
+    N = len(LANDMARKS)
+
+    def __init__(self, info: StreamInfo) -> None:
+        self.info = info
+        self.last_t = -math.inf
+        self.repaired = 0  # the rig's rotations are exact: nothing to repair
+        w, h = info.image_size or (1, 1)  # no image size: keypoints stay normalised (a 1x1 image)
+        self._scale = np.array([w, h, 1.0])
+
+    def decode(self, message: bytes | str) -> RotationFrame:
+        doc = unpack_map(message, ("t", "world"))
+        t = read_time(doc["t"], self.last_t)
+        if doc["world"] is None:
+            self.last_t = t
+            return RotationFrame.missing(self.info, t, _client_reason(doc.get("reason"), "no person found"))
+        world = read_floats(doc["world"], 3 * self.N, "world", f"[{self.N}, 3]").reshape(self.N, 3)
+        far = float(np.abs(world).max())
+        if far > _LANDMARK_RANGE_M:
+            raise FrameError(f"world: a landmark {far:.3g} from the hip centre; expected MediaPipe world "
+                             f"landmarks in metres (not pixels)")
+        vis = doc.get("visibility")
+        confidence = None
+        if vis is not None:
+            confidence = rig_confidence(read_floats(vis, self.N, "visibility", f"[{self.N}]"))
+        image = doc.get("image")
+        keypoints = None
+        if image is not None:
+            normalised = read_floats(image, 3 * self.N, "image", f"[{self.N}, 3]").reshape(self.N, 3)
+            keypoints = normalised * self._scale
+        R = rig_rotations(world)
+        bad = np.flatnonzero(~np.isfinite(R).all(axis=(1, 2)))
+        if len(bad):
+            names = [SEGMENTS[int(i)] for i in bad]
+            raise FrameError(f"world: degenerate landmarks (coincident points) for segment(s) {names}")
+        self.last_t = t
+        return RotationFrame(info=self.info, t=t, R=R, root=None, keypoints=keypoints,
+                             confidence=confidence)

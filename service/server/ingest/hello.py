@@ -1,0 +1,226 @@
+"""The ingest hello: ``parse_hello`` (``WS /ws/ingest``) and ``parse_camera_hello`` (``WS /ws/camera``)
+check a connection's first message completely and say in ``HelloError`` why one is refused.
+
+A valid ingest hello becomes an ``IngestSetup``: the stream's kind (``rotations`` or
+``landmarks``), an optional stream name, its ``StreamInfo`` and its table. The table must be a
+shipped one (an id, never a path); a named skeleton must be the table's body model; the
+segments, rest pose and up axis must be what the extractor accepts (``AngleExtractor``'s own
+construction checks). Landmark streams go through the landmark rig (``RIG_SKELETON``).
+docs/protocol.md ("Ingest", "Browser camera") is the reference for clients.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from core.extractor import AngleExtractor
+from core.filters import FilterSpec
+from core.rig.landmark_rig import LANDMARKS, SEGMENTS
+from core.tables import SchemaError, Table, load_table, shipped_skeletons, shipped_tables
+from service.frames import StreamInfo
+from service.server.ingest.decoders import is_number
+from service.server.protocol import PROTOCOL_VERSION
+
+__all__ = ["CLOSE_POLICY", "RIG_SKELETON", "RIG_TABLE", "HelloError", "IngestSetup", "Kind",
+           "parse_camera_hello", "parse_hello"]
+
+CLOSE_POLICY = 1008  # a refused hello or access
+Float = NDArray[np.float64]
+Kind = Literal["rotations", "landmarks"]
+#: The rig's stream layout: what a ``landmarks`` connection (and the browser camera) produces.
+RIG_SKELETON, RIG_TABLE = "MediaPipeRig", "mediapipe_landmarks"
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+_SEGMENT = re.compile(r"[^\x00-\x1f]{1,64}")
+
+
+class HelloError(ValueError):
+    """A hello (or the admission of a connection) is refused; ``code`` is the close code."""
+
+    def __init__(self, reason: str, code: int = CLOSE_POLICY) -> None:
+        super().__init__(reason)
+        self.code = code
+
+
+@dataclass(frozen=True, slots=True)
+class IngestSetup:
+    """What a valid hello declared: the stream's layout and its table."""
+
+    kind: Kind
+    name: str | None
+    info: StreamInfo
+    table: Table
+
+
+_HELLO_KEYS: dict[str, frozenset[str]] = {
+    "rotations": frozenset({"type", "protocol", "kind", "stream", "estimator", "skeleton", "segments",
+                            "rest", "up", "table"}),
+    "landmarks": frozenset({"type", "protocol", "kind", "stream", "estimator", "skeleton", "table",
+                            "image_size"}),
+}
+
+
+def parse_hello(text: str, *, max_segments: int = 256) -> IngestSetup:
+    """Validate an ingest hello completely (see module docstring); ``HelloError`` says why not."""
+    try:
+        doc = json.loads(text)
+    except ValueError as exc:
+        raise HelloError(f"hello: not JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise HelloError(f"hello: expected a JSON object, got {type(doc).__name__}")
+    if doc.get("type") != "hello":
+        raise HelloError(f"hello: expected type 'hello' first, got {doc.get('type')!r}")
+    if doc.get("protocol") != PROTOCOL_VERSION:
+        raise HelloError(f"protocol: this server speaks {PROTOCOL_VERSION}, got {doc.get('protocol')!r}")
+    kind = doc.get("kind")
+    if kind not in _HELLO_KEYS:
+        raise HelloError(f"kind: expected 'rotations' or 'landmarks', got {kind!r}")
+    unknown = sorted(set(doc) - _HELLO_KEYS[kind])
+    if unknown:
+        raise HelloError(f"hello: unknown field(s) {unknown} for kind {kind!r}; expected some of "
+                         f"{sorted(_HELLO_KEYS[kind])}")
+    name = _stream_name(doc.get("stream"))
+    estimator = doc.get("estimator", "ingest" if kind == "rotations" else "browser-mediapipe")
+    if not (isinstance(estimator, str) and _NAME.fullmatch(estimator)):
+        raise HelloError(f"estimator: expected a short name (letters, digits, '_', '.', '-'), got "
+                         f"{estimator!r}")
+    table = _hello_table(doc.get("table") or (RIG_TABLE if kind == "landmarks" else None))
+    body_model = _hello_skeleton(doc.get("skeleton"), table)
+    if kind == "landmarks":
+        if body_model != RIG_SKELETON:
+            raise HelloError(f"table: {table.id!r} is for body model {body_model}; landmark frames go "
+                             f"through the landmark rig ({RIG_SKELETON}), e.g. table {RIG_TABLE!r}")
+        size = _image_size(doc.get("image_size"))
+        info = StreamInfo(estimator=estimator, skeleton=body_model, table=table.id, segments=SEGMENTS,
+                          keypoint_names=LANDMARKS, image_size=size)
+        _check_layout(table, info)
+        return IngestSetup(kind="landmarks", name=name, info=info, table=table)
+    segments = _segments(doc.get("segments"), max_segments)
+    rest = _rest(doc.get("rest"), len(segments))
+    up = _up(doc.get("up"))
+    info = StreamInfo(estimator=estimator, skeleton=body_model, table=table.id, segments=segments,
+                      rest=rest, up=up)
+    _check_layout(table, info)
+    return IngestSetup(kind="rotations", name=name, info=info, table=table)
+
+
+def parse_camera_hello(text: str) -> tuple[str | None, Table]:
+    """A browser camera's hello: ``{"type": "hello", "protocol": 1, "stream"?, "table"?}`` ->
+    (stream name or None, the table: a landmark-rig table, default mediapipe_landmarks)."""
+    try:
+        doc = json.loads(text)
+    except ValueError as exc:
+        raise HelloError(f"hello: not JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("type") != "hello":
+        raise HelloError("hello: expected a JSON object with type 'hello' first")
+    if doc.get("protocol") != PROTOCOL_VERSION:
+        raise HelloError(f"protocol: this server speaks {PROTOCOL_VERSION}, got {doc.get('protocol')!r}")
+    unknown = sorted(set(doc) - {"type", "protocol", "stream", "table"})
+    if unknown:
+        raise HelloError(f"hello: unknown field(s) {unknown}; expected some of ['protocol', 'stream', "
+                         f"'table', 'type']")
+    name = _stream_name(doc.get("stream"))
+    table = _hello_table(doc.get("table") or RIG_TABLE)
+    if table.body_model != RIG_SKELETON:
+        raise HelloError(f"table: {table.id!r} is for body model {table.body_model}; the camera's estimator "
+                         f"gives landmark-rig segments ({RIG_SKELETON}), e.g. table {RIG_TABLE!r}")
+    _check_layout(table, StreamInfo(estimator="camera", skeleton=RIG_SKELETON, table=table.id,
+                                    segments=SEGMENTS))
+    return name, table
+
+
+def _stream_name(name: object) -> str | None:
+    if name is None or (isinstance(name, str) and _NAME.fullmatch(name)):
+        return name
+    raise HelloError(f"stream: expected 1-64 letters, digits, '_', '.', '-' (starting with a letter or "
+                     f"digit), got {name!r}")
+
+
+def _hello_table(value: object) -> Table:
+    if value is None:
+        raise HelloError(f"table: required for kind 'rotations' (one of {sorted(shipped_tables())})")
+    if not isinstance(value, str) or value not in shipped_tables():  # ids only, never a path
+        raise HelloError(f"table: no table {value!r}; this server has {sorted(shipped_tables())}")
+    try:
+        return load_table(value)
+    except (SchemaError, ValueError, OSError) as exc:  # pragma: no cover - a broken installation
+        raise HelloError(f"table: {value!r} cannot be loaded ({exc})") from None
+
+
+def _hello_skeleton(value: object, table: Table) -> str:
+    """The table's body model; a named skeleton (file id or body model) must be the same one."""
+    body_model = table.body_model
+    if value is None:
+        return body_model
+    files = {path.stem: model for model, path in shipped_skeletons().items()}
+    model = files.get(value) if isinstance(value, str) else None
+    model = model or (value if isinstance(value, str) and value in shipped_skeletons() else None)
+    if model is None:
+        raise HelloError(f"skeleton: unknown {value!r}; known are {sorted(files)} (or their body models "
+                         f"{sorted(files.values())})")
+    if model != body_model:
+        raise HelloError(f"skeleton: {value!r} ({model}) does not match table {table.id!r}, which is for "
+                         f"body model {body_model}")
+    return body_model
+
+
+def _segments(value: object, max_segments: int) -> tuple[str, ...]:
+    if not isinstance(value, list) or not value:
+        raise HelloError("segments: expected a non-empty list of segment names (the rows of R)")
+    if len(value) > max_segments:
+        raise HelloError(f"segments: {len(value)} names exceed the limit of {max_segments}")
+    bad = [v for v in value if not (isinstance(v, str) and _SEGMENT.fullmatch(v))]
+    if bad:
+        raise HelloError(f"segments: expected names of 1-64 printable characters, got {bad[:3]!r}")
+    dup = sorted({v for v in value if value.count(v) > 1})
+    if dup:
+        raise HelloError(f"segments: names must be unique, {dup} repeat")
+    return tuple(value)
+
+
+def _rest(value: object, n: int) -> Float | None:
+    if value is None:
+        return None
+    try:
+        rest = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise HelloError(f"rest: expected [{n}][3][3] numbers (one rotation per segment) or null") from None
+    if rest.shape != (n, 3, 3):
+        raise HelloError(f"rest: expected shape [{n}, 3, 3] (one rotation per segment), got "
+                         f"{list(rest.shape)}")
+    return rest
+
+
+def _up(value: object) -> tuple[float, float, float] | None:
+    if value is None:
+        return None
+    if not (isinstance(value, list) and len(value) == 3 and all(is_number(v) for v in value)):
+        raise HelloError(f"up: expected [x, y, z] (a unit vector) or null, got {value!r}")
+    return (float(value[0]), float(value[1]), float(value[2]))
+
+
+def _image_size(value: object) -> tuple[int, int] | None:
+    if value is None:
+        return None
+    if not (isinstance(value, list) and len(value) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 16384 for v in value)):
+        raise HelloError(f"image_size: expected [width, height] in pixels or null, got {value!r}")
+    return (value[0], value[1])
+
+
+def _check_layout(table: Table, info: StreamInfo) -> None:
+    """The extractor's own construction checks: segments cover the table, rest pose, up axis."""
+    try:
+        AngleExtractor(table, segments=info.segments, rest=info.rest, up=info.up,
+                       filter=FilterSpec(kind="none"))
+    except ValueError as exc:
+        reason = str(exc)
+        strangers = sorted(set(info.segments) - set(table.skeleton.segment_names))
+        if reason.startswith("stream lacks") and strangers:
+            reason += f" (not names of {table.body_model}'s skeleton: {strangers[:8]})"
+        raise HelloError(reason) from None

@@ -1,0 +1,293 @@
+"""The connections of ``WS /ws/ingest`` and ``WS /ws/camera``: their limits (``IngestConfig``), one
+``Link`` each (who, which stream, counters), the ``IngestHub`` that admits and registers them
+(``app.state.ingest``; routes get it with ``HubDep``) and ``run_link``, which runs one.
+
+Everything a connection sends goes through one queue and one sender task (latest wins, the
+broadcaster's rules), so a client that does not read never blocks the server. A refused
+connection gets an ``error`` (seq null) and a close: 1008 for a refused hello or access, 1009
+for a message over the size limit, 1013 when at capacity or too slow, 1011 when a task failed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import json
+import logging
+from collections import deque
+from collections.abc import Callable, Coroutine
+from dataclasses import dataclass, field
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import Depends, WebSocket
+from starlette.requests import HTTPConnection
+
+from core.tables import Table
+from service.frames import StreamInfo
+from service.server.access import Access, websocket_access
+from service.server.broadcast import CLOSE_TRY_AGAIN, Broadcaster, Subscriber, websocket_send
+from service.server.ingest.hello import HelloError
+from service.server.live import LiveStream, StreamExtractor
+from service.server.protocol import PROTOCOL_VERSION, hello_message
+from service.server.runtime import LIVE_STREAM, Runtime
+
+__all__ = ["CLOSE_SERVER_ERROR", "CLOSE_TOO_BIG", "HubDep", "IngestConfig", "IngestHub", "Link", "Outcome",
+           "error_message", "get_hub", "link_for", "ready_message", "receive_hello", "receive_message",
+           "refuse", "reject", "run_link", "stream_extractor"]
+
+log = logging.getLogger("jointangles.ingest")
+
+CLOSE_TOO_BIG = 1009  # a message over the size limit
+CLOSE_SERVER_ERROR = 1011
+
+
+@dataclass(frozen=True, slots=True)
+class IngestConfig:
+    """Limits of the ingest and camera endpoints (the service's settings may fill them).
+
+    ``max_message_bytes`` applies to every ingest message, hello included; ``max_camera_bytes``
+    to every camera message. uvicorn's own ``ws_max_size`` must be at least the larger of the
+    two (``ws_max_size`` below): uvicorn closes a bigger message itself, with 1009, before the
+    application sees it.
+    """
+
+    max_message_bytes: int = 64 * 1024
+    max_camera_bytes: int = 1024 * 1024
+    max_ingest_streams: int = 64
+    max_segments: int = 256
+    ack_interval_s: float = 1.0
+    hello_timeout_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.max_message_bytes < 1024 or self.max_camera_bytes < 1024:
+            raise ValueError("IngestConfig: message limits must be at least 1024 bytes")
+        if self.max_ingest_streams < 0 or self.max_segments < 1:
+            raise ValueError("IngestConfig: max_ingest_streams >= 0 and max_segments >= 1 expected")
+        if not (self.ack_interval_s > 0 and self.hello_timeout_s > 0):
+            raise ValueError("IngestConfig: ack_interval_s and hello_timeout_s must be > 0")
+
+    @property
+    def ws_max_size(self) -> int:
+        """The smallest uvicorn ``ws_max_size`` that leaves these limits to the application."""
+        return max(self.max_message_bytes, self.max_camera_bytes)
+
+
+@dataclass(slots=True)
+class Link:
+    """One ingest or camera connection: who (``access``), which stream, its counters.
+
+    ``session`` is the session an invite binds the connection to (``Access.session_id`` when the
+    access check sets one): the hook for recording a patient's own stream.
+    """
+
+    kind: str
+    stream_id: str
+    access: Access
+    session: str | None = None
+    received: int = 0  # messages after the hello
+    accepted: int = 0
+    rejected: int = 0
+    repaired: int = 0  # ingest: near-rotations re-orthonormalised
+    dropped: int = 0  # camera: frames replaced while the estimator was busy
+    processed: int = 0  # camera: frames estimated
+    last_error: str = ""
+    handle_s: deque[float] = field(default_factory=lambda: deque(maxlen=600))  # server time per frame
+    estimate_s: deque[float] = field(default_factory=lambda: deque(maxlen=60))  # camera only
+
+    def counters(self) -> dict[str, Any]:
+        doc: dict[str, Any] = {"type": "ack", "frames": self.accepted, "rejected": self.rejected}
+        if self.kind != "camera":
+            doc["repaired"] = self.repaired
+        else:
+            doc |= {"processed": self.processed, "dropped": self.dropped,
+                    "estimate_ms": None if not self.estimate_s else
+                    round(float(np.median(np.asarray(self.estimate_s))) * 1e3, 2)}
+        return doc
+
+
+class IngestHub:
+    """The endpoints' shared state (``app.state.ingest``): limits, links, the camera slots."""
+
+    def __init__(self, runtime: Runtime, config: IngestConfig | None = None) -> None:
+        self.runtime = runtime
+        self.config = config or IngestConfig()
+        self.links: dict[str, Link] = {}  # stream id -> connection
+        self.camera_active = 0  # camera slots taken (held until the estimator is closed)
+        self._ids = itertools.count(1)
+        # hooks for the app: a patient's invite records its own session on the new stream
+        self.on_register: Callable[[Link, LiveStream], None] | None = None
+        self.on_unregister: Callable[[Link, LiveStream], None] | None = None
+
+    async def authorize(self, websocket: WebSocket, ticket: str | None, action: str) -> Access | None:
+        """The caller's access for ``action`` ("ingest", "camera"), or None after closing the socket
+        (``service.server.access.websocket_access``: a ticket, an invite or a key)."""
+        return await websocket_access(self.runtime, websocket, ticket, action)
+
+    @property
+    def max_camera_streams(self) -> int:
+        return self.runtime.settings.max_camera_streams
+
+    def ingest_count(self) -> int:
+        return sum(1 for link in self.links.values() if link.kind != "camera")
+
+    def claim(self, name: str | None, prefix: str) -> str:
+        """A free stream id: ``name`` when it is free (HelloError 1013 when not), else prefix-n."""
+        streams = self.runtime.streams
+        if name is not None:
+            if name in streams or name == LIVE_STREAM:
+                raise HelloError(f"stream {name!r} is already live; try again later or choose another name",
+                                 CLOSE_TRY_AGAIN)
+            return name
+        while True:
+            sid = f"{prefix}-{next(self._ids)}"
+            if sid not in streams:
+                return sid
+
+    def register(self, link: Link, stream: LiveStream) -> None:
+        self.runtime.streams[link.stream_id] = stream
+        self.links[link.stream_id] = link
+        if self.on_register is not None:
+            self.on_register(link, stream)
+
+    def unregister(self, link: Link, stream: LiveStream) -> None:
+        """Remove the stream (if it is still this one) and tell its viewers it ended."""
+        if self.runtime.streams.get(link.stream_id) is stream:
+            del self.runtime.streams[link.stream_id]
+        if self.links.get(link.stream_id) is link:
+            del self.links[link.stream_id]
+        if self.on_unregister is not None:
+            self.on_unregister(link, stream)
+        reason = f"the {_endpoint(link)} connection closed"
+        stream.broadcaster.announce(json.dumps({"type": "end", "stream": link.stream_id, "reason": reason}))
+        stream.broadcaster.end(reason)
+
+
+def _endpoint(link: Link) -> str:
+    return "camera" if link.kind == "camera" else "ingest"
+
+
+def link_for(kind: str, stream_id: str, access: Access) -> Link:
+    """A connection's ``Link``, bound to the invite's session when its access carries one."""
+    return Link(kind=kind, stream_id=stream_id, access=access, session=getattr(access, "session_id", None))
+
+
+def error_message(seq: int | None, reason: str) -> str:
+    return json.dumps({"type": "error", "seq": seq, "reason": reason})
+
+
+def reject(link: Link, sub: Subscriber, seq: int, reason: str) -> None:
+    """Count a refused frame and queue its ``error`` for the client."""
+    link.rejected += 1
+    link.last_error = reason
+    sub.offer(error_message(seq, reason))
+
+
+async def refuse(websocket: WebSocket, code: int, reason: str) -> None:
+    """Send an ``error`` (seq null) and close with ``code`` (the reason cut to what fits)."""
+    with contextlib.suppress(Exception):
+        await websocket.send_text(error_message(None, reason))
+        await websocket.close(code=code, reason=_close_reason(reason))
+
+
+def _close_reason(reason: str) -> str:
+    return reason.encode()[:123].decode(errors="ignore")  # a close frame carries <= 123 bytes
+
+
+def stream_extractor(rt: Runtime, table: str | None = None) -> StreamExtractor:
+    """The extractor of an ingest or camera stream: the service's filter, the stream's table."""
+    return StreamExtractor(filter=rt.settings.filter_spec(), table=table)
+
+
+def ready_message(setup_kind: str, stream: LiveStream, info: StreamInfo, table: Table,
+                  limit: int, ack_interval_s: float) -> str:
+    """``ready``: the stream id, its channels and table as a viewer's hello gives them, limits."""
+    hello = json.loads(hello_message(stream_id=stream.id, info=info, table=table, channels=table.channels,
+                                     filter=None, nominal_rate_hz=None))
+    doc = {"type": "ready", "protocol": PROTOCOL_VERSION, "stream": stream.id, "kind": setup_kind,
+           "channels": hello["channels"], "table": hello["table"], "estimator": info.estimator,
+           "max_message_bytes": limit, "ack_interval_s": ack_interval_s}
+    if "warning" in hello:
+        doc["warning"] = hello["warning"]
+    return json.dumps(doc)
+
+
+Outcome = tuple[int, str] | None  # how the receive loop wants the connection closed (None: it closed)
+
+
+async def receive_message(websocket: WebSocket, limit: int) -> bytes | str | tuple[int, str] | None:
+    """The next message; None when the client closed; ``(1009, reason)`` when it is too big."""
+    message = await websocket.receive()
+    if message["type"] == "websocket.disconnect":
+        return None
+    data: bytes | None = message.get("bytes")
+    text: str | None = message.get("text")
+    payload: bytes | str = data if data is not None else (text or "")
+    size = len(payload) if isinstance(payload, bytes) else len(payload.encode())
+    if size > limit:
+        return (CLOSE_TOO_BIG, f"message of {size} bytes exceeds the {limit}-byte limit")
+    return payload
+
+
+async def run_link(websocket: WebSocket, link: Link, sub: Subscriber, broadcaster: Broadcaster,
+                   receive_loop: Callable[[], Coroutine[Any, Any, Outcome]], ack_interval_s: float,
+                   background: tuple[Callable[[], Coroutine[Any, Any, None]], ...] = ()) -> None:
+    """Run a connection: its receive loop, one sender for ``sub``, the acks and ``background``;
+    close as the receive loop says (1013 when the client is too slow, 1011 when a task failed)."""
+
+    async def acks() -> None:
+        last: dict[str, Any] = {}
+        while True:
+            await asyncio.sleep(ack_interval_s)
+            doc = link.counters()
+            if doc != last and link.received:
+                sub.offer(json.dumps(doc))
+                last = doc
+
+    sender = asyncio.create_task(broadcaster.send_loop(sub, websocket_send(websocket)),
+                                 name=f"send {link.stream_id}")
+    acker = asyncio.create_task(acks(), name=f"ack {link.stream_id}")
+    receiver = asyncio.create_task(receive_loop(), name=f"receive {link.stream_id}")
+    extra = [asyncio.create_task(fn(), name=f"{link.kind} {link.stream_id}") for fn in background]
+    close: tuple[int, str] | None = None
+    try:
+        done, _ = await asyncio.wait({sender, receiver, *extra}, return_when=asyncio.FIRST_COMPLETED)
+        failed = [t for t in done if t is not sender and t.exception() is not None]
+        if failed:
+            log.error("%s %s: a task failed", link.kind, link.stream_id, exc_info=failed[0].exception())
+            close = (CLOSE_SERVER_ERROR, "internal error")
+        elif receiver in done:
+            close = receiver.result()
+        elif sub.closed_reason:
+            close = (CLOSE_TRY_AGAIN, sub.closed_reason)
+    finally:
+        for task in (receiver, acker, sender, *extra):
+            await Broadcaster.cancel(task)
+    if close is not None:
+        with contextlib.suppress(Exception):
+            await websocket.close(code=close[0], reason=_close_reason(close[1]))
+
+
+async def receive_hello(websocket: WebSocket, cfg: IngestConfig, limit: int) -> str | None:
+    """The hello's text (None: the client left); ``HelloError`` for a late, big or binary one."""
+    try:
+        message = await asyncio.wait_for(receive_message(websocket, limit), cfg.hello_timeout_s)
+    except TimeoutError:
+        raise HelloError(f"no hello within {cfg.hello_timeout_s:g} s") from None
+    if message is None:
+        return None
+    if isinstance(message, tuple):
+        raise HelloError(message[1], message[0])
+    if isinstance(message, bytes):
+        raise HelloError("hello: the first message must be the JSON hello, as a text message")
+    return message
+
+
+def get_hub(conn: HTTPConnection) -> IngestHub:
+    """The app's ingest hub (a FastAPI dependency for the ingest and camera routes)."""
+    hub: IngestHub = conn.app.state.ingest
+    return hub
+
+
+HubDep = Annotated[IngestHub, Depends(get_hub)]
