@@ -34,6 +34,7 @@ from core.tables import SchemaError
 from service.assets import DEMO_CLIP
 from service.capture.estimators import DEFAULT_ESTIMATOR, EstimatorError, create_estimator
 from service.server.settings import Settings, SettingsError, add_arguments, settings_from
+from service.source_spec import is_live
 
 COMMANDS = ("serve", "keys", "run", "process")
 
@@ -135,7 +136,7 @@ def _serve(args: argparse.Namespace) -> None:
         print(settings.describe())
         return
     source = _source(settings)
-    live = not (source == "demo" or source.startswith("replay:") or Path(source).is_file())
+    live = is_live(source)  # a file, the demo or a replay loops; a camera, stream or push does not
     config = WorkerConfig(source=source, estimator=settings.estimator, table=settings.table,
                           loop=not live)
     print(f"jointangles: {config.describe()}; http://{settings.host}:{settings.port}/", flush=True)

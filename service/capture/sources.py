@@ -30,7 +30,6 @@ from __future__ import annotations
 import enum
 import math
 import os
-import re
 import socket
 import sys
 import threading
@@ -46,6 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.frames import ImageFrame
+from service.source_spec import STREAM_SCHEMES, file_path, source_kind
 from service.urls import redact_url
 
 __all__ = [
@@ -62,12 +62,9 @@ __all__ = [
     "redact_url",
 ]
 
-#: URL schemes that ``open_source`` treats as a network stream (read by OpenCV's FFmpeg backend).
-STREAM_SCHEMES = ("rtsp", "rtsps", "http", "https", "udp", "tcp")
 #: Frame interval assumed for a file whose container reports no usable fps.
 DEFAULT_FPS = 30.0
 
-_CAMERA_PATH = re.compile(r"^/dev/(video\d+|v4l/.+)$")
 
 
 class SourceState(enum.Enum):
@@ -510,29 +507,28 @@ def open_source(spec: str | int, *, loop: bool = False, width: int | None = None
       ``StreamSource``;
     - ``file://PATH`` or anything else -> ``FileSource`` (``loop`` applies only here).
 
-    Raises ``ValueError`` for a spec that cannot be meant (empty, another URL scheme, options
-    that do not apply to its kind). A file that does not exist is *not* an error here: it may
-    appear later, so the source reports it (RECONNECTING) and keeps trying.
+    ``service.source_spec.source_kind`` decides the kind. Raises ``ValueError`` for a spec that
+    cannot be meant (empty, another URL scheme, ``demo``/``push``/``replay:``, which the worker
+    builds itself, options that do not apply to its kind). A file that does not exist is *not*
+    an error here: it may appear later, so the source reports it (RECONNECTING) and keeps trying.
     """
     text = str(spec).strip()
     if not text:
         raise ValueError("open_source: empty source spec")
+    kind = source_kind(text)
     camera_opts = any(v is not None for v in (width, height, fps))
-    if text.isdigit() or _CAMERA_PATH.match(text):
+    if kind == "camera":
         if loop:
             raise ValueError(f"open_source: loop applies to files, not to camera {text}")
         return CameraSource(int(text) if text.isdigit() else text, width=width, height=height,
                             fps=fps, backoff=backoff)
     if camera_opts:
         raise ValueError(f"open_source: width/height/fps apply to cameras, not to {redact_url(text)!r}")
-    scheme = text.split("://", 1)[0].lower() if "://" in text else ""
-    if scheme in STREAM_SCHEMES:
+    if kind == "stream":
         if loop:
             raise ValueError(f"open_source: loop applies to files, not to {redact_url(text)!r}")
         return StreamSource(text, backoff=backoff)
-    if scheme == "file":
-        return FileSource(text[len("file://"):], loop=loop, backoff=backoff)
-    if scheme:
-        raise ValueError(f"open_source: unsupported URL scheme {scheme!r} in {redact_url(text)!r}; "
-                         f"expected one of {', '.join(STREAM_SCHEMES)} or a file path")
-    return FileSource(text, loop=loop, backoff=backoff)
+    if kind == "file":
+        return FileSource(file_path(text), loop=loop, backoff=backoff)
+    raise ValueError(f"open_source: {text!r} names a {kind} source, which the worker builds itself; "
+                     "expected a camera, a stream URL or a file")
