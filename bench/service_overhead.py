@@ -159,7 +159,7 @@ def run(layout: str, *, frames: int, paced_s: float, rate: float, subscribers: i
             recorder = SessionRecorder(store, sid)
             rec_ = recorder
 
-            def record_frame(frame: LiveFrame) -> None:  # what service/server/sessions/routes.py attaches
+            def record_frame(frame: LiveFrame) -> None:  # what service/server/sessions/recording.py attaches
                 rec_.record(frame.rotation, frame.raw, frame.filtered)
 
             listener = Timed(record_frame)
