@@ -109,17 +109,17 @@ class PushChannel:
     @property
     def pushed(self) -> int:
         """Frames accepted into the queue (some of them may later be dropped)."""
-        return int(self._counts[0])
+        return self._read(0)
 
     @property
     def dropped(self) -> int:
         """Frames discarded because the queue was full."""
-        return int(self._counts[1])
+        return self._read(1)
 
     @property
     def refused(self) -> int:
         """``push`` calls refused by the checks."""
-        return int(self._counts[2])
+        return self._read(2)
 
     def get(self, timeout: float) -> tuple[bytes, float] | None:
         """The oldest queued ``(jpeg, t)``, waiting up to ``timeout`` s (worker side)."""
@@ -133,6 +133,11 @@ class PushChannel:
         """Close this process's end without waiting for queued frames to be flushed."""
         self._queue.close()
         self._queue.cancel_join_thread()
+
+    def _read(self, i: int) -> int:
+        """A count, read without the array's lock: a worker killed while holding that lock
+        must not hang whoever reads the counts next (an aligned int64 read is atomic)."""
+        return int(self._counts.get_obj()[i])
 
     def _count(self, i: int) -> None:
         with self._counts.get_lock():

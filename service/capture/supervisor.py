@@ -17,6 +17,10 @@ dead one: after ``stall_after_s`` of silence while running, ``STARTUP_GRACE_S`` 
 With ``WorkerConfig.preview`` the supervisor also owns the preview slot
 (``jointangles-<instance>-preview``, service/shm/preview.py): created with the first worker that
 needs it, kept across restarts, removed on ``close``.
+
+``PushWorker`` is a supervisor of one ``"push"`` worker for a browser camera: the service hands it
+one JPEG at a time and polls for its result (see the class). This module is the web server's
+only way into the capture side, so it also re-exports ``WorkerConfig`` and ``check_jpeg``.
 """
 
 from __future__ import annotations
@@ -31,18 +35,34 @@ from dataclasses import dataclass, replace
 from types import TracebackType
 from typing import Any, Self
 
-from service.capture.push import PushChannel
+from service.capture.estimators import DEFAULT_ESTIMATOR
+from service.capture.push import DEFAULT_MAX_BYTES, PushChannel, check_jpeg
 from service.capture.sources import Backoff
 from service.capture.worker import EXIT_FATAL, WorkerConfig, WorkerReport, run_worker
-from service.frames import StreamInfo
+from service.frames import RotationFrame, StreamInfo
 from service.shm.preview import PreviewReader, PreviewSlot
-from service.shm.ring_buffer import RingReader, RotationRing
+from service.shm.ring_buffer import RingReader, RotationRing, remove_stale_ring, ring_name
+from service.shm.segments import sweep_stale
 
-__all__ = ["WorkerHealth", "WorkerState", "WorkerSupervisor"]
+__all__ = [
+    "DEFAULT_MAX_BYTES",
+    "PushResult",
+    "PushWorker",
+    "PushWorkerError",
+    "WorkerConfig",
+    "WorkerHealth",
+    "WorkerState",
+    "WorkerSupervisor",
+    "check_jpeg",
+    "push_instance",
+    "sweep_push_rings",
+]
 
 _CTX = multiprocessing.get_context("spawn")
 RESTART_BACKOFF = Backoff(initial=1.0, maximum=30.0)
 HEALTHY_AFTER_S = 30.0
+#: A browser camera's worker is restarted sooner: someone is waiting in front of the camera.
+PUSH_RESTART_BACKOFF = Backoff(initial=0.5, maximum=5.0)
 #: A running worker that sends no report for this long is taken for hung and restarted (a
 #: starting one gets STARTUP_GRACE_S: loading a model can take a while).
 STALL_AFTER_S, STARTUP_GRACE_S = 15.0, 120.0
@@ -81,8 +101,9 @@ class WorkerSupervisor:
     """Runs one worker for ``config`` and owns the ring it writes (see module docstring).
 
     ``instance`` names the ring (``jointangles-<instance>-rotations``); a stale ring of that name
-    left by a crash is removed. A ``"push"`` source gets a ``PushChannel`` that lives as long as
-    the supervisor (``push()`` feeds it), so pushed frames survive a worker restart.
+    left by a crash is removed. A ``"push"`` source gets a fresh ``PushChannel`` with each worker
+    incarnation (``push()`` feeds it): a worker killed inside ``Queue.get`` leaves the old
+    channel's lock held for good, so frames pushed before a restart are lost, never stuck.
     """
 
     def __init__(self, config: WorkerConfig | None = None, *, instance: str = "default", slots: int = 64,
@@ -171,6 +192,12 @@ class WorkerSupervisor:
             raise ValueError("push: the worker's source is not 'push'")
         channel.push(jpeg, t)
 
+    @property
+    def push_refused(self) -> int:
+        """``push`` calls refused by the cheap checks (the source's ``rejected`` counts them too)."""
+        channel = self._push
+        return 0 if channel is None else channel.refused
+
     def health(self) -> WorkerHealth:
         with self._lock:
             now = time.monotonic()
@@ -235,7 +262,9 @@ class WorkerSupervisor:
     def _spawn(self) -> None:
         """Start a new worker incarnation (caller holds the lock)."""
         self._release_ipc()
-        if self._config.source == "push" and self._push is None:
+        if self._config.source == "push":
+            if self._push is not None:
+                self._push.close()
             self._push = PushChannel(context=_CTX)
         if self._config.preview and self._preview is None:
             self._preview = PreviewSlot.create(self._instance)
@@ -316,3 +345,145 @@ class WorkerSupervisor:
         self._retry_at = time.monotonic() + self._delay
         self._delay = self._backoff.next(self._delay)
         self._proc = None
+
+
+
+def push_instance(base: str, n: int) -> str:
+    """The instance name of a service's ``n``-th push worker, ``<base>-cam<n>`` (``base`` is cut
+    so that the name stays within the 32 characters an instance may have)."""
+    suffix = f"-cam{n}"
+    name = f"{base[:32 - len(suffix)].rstrip('-')}{suffix}"
+    ring_name(name)  # ValueError for a base that cannot name shared memory
+    return name
+
+
+def sweep_push_rings(base: str) -> list[str]:
+    """Remove the rings of ``base``'s push workers that a crashed service left behind (those whose
+    owner is still alive stay); the names removed."""
+    prefix = push_instance(base, 0).removesuffix("-cam0")
+    return sweep_stale(f"jointangles-{prefix}-cam*-rotations", remove_stale_ring)
+
+
+class PushWorkerError(RuntimeError):
+    """A push worker could not start (the message says why: the worker's own error, or a timeout)."""
+
+
+@dataclass(frozen=True, slots=True)
+class PushResult:
+    """What ``PushWorker.poll`` found: the frames the worker wrote since the last poll, and, when
+    the frame in flight will never come back, why (``failed``; the worker refused it or died)."""
+
+    frames: list[RotationFrame]
+    failed: str = ""
+
+
+class PushWorker:
+    """One worker process that estimates JPEGs handed to it one at a time (a browser camera).
+
+    Made in the web process, one per camera connection: it owns a ``WorkerSupervisor`` of a
+    ``"push"`` worker with its own ring (``instance`` names both, so connections never share
+    shared memory). ``start()`` (blocking, seconds: the model loads) returns the stream's
+    ``StreamInfo``; then ``submit(jpeg, t)`` pushes one frame while none is in flight and
+    ``poll()`` (cheap, never blocks) returns the frames written to the ring since its previous
+    call; the frame in flight is done when a frame with its ``t`` comes back, or when ``poll``
+    says it failed: the worker refused it (it did not decode; the reason comes from the worker's
+    next report, within ``report_every``) or the worker died, in which case the supervisor
+    restarts it (``restarts``; ``ready`` is False until the new one runs). ``close()`` stops the
+    worker and removes its ring (blocking, at most a few seconds).
+    """
+
+    def __init__(self, instance: str, *, estimator: str = DEFAULT_ESTIMATOR, report_every: float = 0.1,
+                 backoff: Backoff = PUSH_RESTART_BACKOFF) -> None:
+        config = WorkerConfig(source="push", estimator=estimator, report_every=report_every)
+        self._sup = WorkerSupervisor(config, instance=instance, slots=16, max_segments=64,
+                                     max_keypoints=64, backoff=backoff)
+        self._reader: RingReader | None = None
+        self._inflight: tuple[float, int | None] | None = None  # (t, pid of the worker it went to)
+        self._rejected: dict[int, int] = {}  # worker pid -> frames its source refused, as last seen
+
+    @property
+    def ring_name(self) -> str:
+        return self._sup.ring_name
+
+    @property
+    def busy(self) -> bool:
+        """A frame is in flight: ``submit`` must wait for ``poll`` to finish it."""
+        return self._inflight is not None
+
+    @property
+    def ready(self) -> bool:
+        """The worker runs (False while it restarts after dying)."""
+        return self._sup.health().state is WorkerState.RUNNING
+
+    @property
+    def restarts(self) -> int:
+        return self._sup.health().restarts
+
+    def health(self) -> WorkerHealth:
+        return self._sup.health()
+
+    def start(self, timeout: float = 60.0) -> StreamInfo:
+        """Start the worker and wait until it has published its stream (PushWorkerError if it
+        could not start within ``timeout`` seconds)."""
+        self._sup.start()
+        self._reader = self._sup.reader()
+        deadline = time.monotonic() + timeout
+        while True:
+            self._reader.read_new()  # brings the reader's view of the stream up to date
+            info = self._reader.stream
+            health = self._sup.health()
+            if info is not None and health.state is WorkerState.RUNNING:
+                self._inflight = None
+                return info
+            if health.state is WorkerState.BACKOFF:
+                raise PushWorkerError(health.last_error or "the worker died while starting")
+            if time.monotonic() > deadline:
+                raise PushWorkerError(f"the worker did not start within {timeout:g} s")
+            time.sleep(0.02)
+
+    def submit(self, jpeg: bytes, t: float) -> None:
+        """Hand one JPEG (captured at ``t``) to the worker; ValueError when it is refused."""
+        if self._inflight is not None:
+            raise RuntimeError("PushWorker.submit: a frame is still in flight (poll until it is done)")
+        self._sup.push(jpeg, t)
+        self._inflight = (float(t), self._sup.health().pid)
+
+    def poll(self) -> PushResult:
+        """The frames written since the last poll, and whether the frame in flight failed."""
+        if self._reader is None:
+            raise RuntimeError("PushWorker.poll: call start() first")
+        frames, _ = self._reader.read_new()
+        inflight = self._inflight
+        if inflight is None:
+            return PushResult(frames)
+        if any(f.t >= inflight[0] for f in frames):
+            self._inflight = None
+            return PushResult(frames)
+        health = self._sup.health()
+        if health.pid != inflight[1] or health.state is not WorkerState.RUNNING:
+            self._inflight = None  # the next worker gets a fresh channel: this frame is gone
+            return PushResult(frames, f"the estimator's worker process died ({health.last_error}); "
+                                      "it is being restarted")
+        report = health.report
+        if report is not None and report.pid == inflight[1] and report.source is not None:
+            refused = report.source.rejected - self._sup.push_refused
+            if refused > self._rejected.get(report.pid, 0):
+                self._rejected[report.pid] = refused
+                self._inflight = None
+                reason = report.source.last_error.removeprefix("frame rejected: ")
+                return PushResult(frames, f"jpeg: {reason}")
+        return PushResult(frames)
+
+    def close(self) -> None:
+        """Stop the worker and remove its ring (idempotent)."""
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
+        self._sup.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()

@@ -88,6 +88,7 @@ __all__ = [
     "RingState",
     "RingWriter",
     "RotationRing",
+    "remove_stale_ring",
     "ring_name",
 ]
 
@@ -324,7 +325,7 @@ class RotationRing(_Handle):
         try:
             shm = Shm(name, create=True, size=layout.total)
         except FileExistsError:
-            _remove_stale(name)
+            remove_stale_ring(name)
             shm = Shm(name, create=True, size=layout.total)
         head = shm.buf[:_HEADER_BYTES].cast("q")
         values = {_H_VERSION: _VERSION, _H_SLOTS: slots, _H_MAX_SEG: max_segments,
@@ -348,7 +349,8 @@ class RotationRing(_Handle):
         super().close()
 
 
-def _remove_stale(name: str) -> None:
+def remove_stale_ring(name: str) -> None:
+    """Unlink the ring ``name`` when its recorded owner is gone (FileExistsError when alive)."""
     remove_stale_segment(name, what="rotation ring", magic=_MAGIC, header_bytes=_HEADER_BYTES,
                          magic_word=_H_MAGIC, owner_word=_H_OWNER)
 

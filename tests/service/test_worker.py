@@ -23,7 +23,7 @@ from core.rig.landmark_rig import SEGMENTS
 from core.synthetic import pose_from_angles
 from core.tables import load_table
 from service.capture.sources import Backoff
-from service.capture.supervisor import WorkerState, WorkerSupervisor
+from service.capture.supervisor import PushResult, PushWorker, WorkerState, WorkerSupervisor
 from service.capture.worker import DEMO_CLIP, WorkerConfig
 from service.frames import RotationFrame
 from service.shm.ring_buffer import RingReader
@@ -221,6 +221,65 @@ def test_pushed_jpeg_frames_take_the_same_path(supervisor_factory: Factory) -> N
     assert sum(f.valid for f in got) >= 0.8 * len(got)
     pushed_times = {round(t0 + k / 30, 6) for k in range(len(jpegs))}
     assert {round(f.t, 6) for f in got} <= pushed_times, "each frame keeps the pusher's capture time"
+
+
+def demo_jpegs(n: int, skip: int = 30) -> list[bytes]:
+    cap = cv2.VideoCapture(str(DEMO_CLIP), cv2.CAP_FFMPEG)
+    jpegs = []
+    for i in range(skip + n):
+        ok, image = cap.read()
+        assert ok
+        if i >= skip:
+            jpegs.append(cv2.imencode(".jpg", image)[1].tobytes())
+    cap.release()
+    return jpegs
+
+
+def until_done(worker: PushWorker, t: float, timeout: float = 20.0) -> PushResult:
+    """Poll until the frame in flight (pushed at ``t``) is back or failed."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        result = worker.poll()
+        if result.failed or any(f.t == t for f in result.frames):
+            assert not worker.busy
+            return result
+        time.sleep(0.002)
+    raise AssertionError(f"frame t={t} neither came back nor failed within {timeout} s")
+
+
+def test_a_push_worker_answers_each_frame_refuses_garbage_and_survives_a_kill() -> None:
+    """One frame in flight: each comes back with its t, one that does not decode fails with the
+    worker's reason, a SIGKILLed worker fails the frame in flight and is restarted; close()
+    leaves no process and no segment."""
+    jpegs = demo_jpegs(4)
+    name = instance()
+    worker = PushWorker(name)
+    try:
+        info = worker.start(60)
+        assert info.estimator == "mediapipe-pose-full"
+        pid = worker.health().pid
+        assert pid is not None and pid != os.getpid()
+        worker.submit(jpegs[0], 10.0)
+        with pytest.raises(RuntimeError, match="in flight"):
+            worker.submit(jpegs[1], 10.5)
+        assert until_done(worker, 10.0).frames[-1].t == 10.0  # valid or not: one image is little
+        worker.submit(b"\xff\xd8\xff" + b"\x00" * 100 + b"\xff\xd9", 11.0)  # passes the cheap checks
+        assert "do not decode" in until_done(worker, 11.0).failed
+        worker.submit(jpegs[1], 12.0)
+        assert until_done(worker, 12.0).frames[-1].t == 12.0
+        worker.submit(jpegs[2], 13.0)
+        os.kill(pid, signal.SIGKILL)
+        result = until_done(worker, 13.0)
+        assert result.failed.startswith("the estimator's worker process died") or result.frames
+        wait_for(lambda: worker.ready, 60, "the restarted worker")
+        assert worker.restarts == 1 and worker.health().pid != pid
+        worker.submit(jpegs[3], 14.0)
+        assert until_done(worker, 14.0).frames[-1].t == 14.0
+        last = worker.health().pid
+    finally:
+        worker.close()
+    assert last is not None and not Path(f"/proc/{last}").exists()
+    assert shm_names(f"jointangles-{name}-") == []
 
 
 def test_an_onnx_model_s_rotations_reach_the_ring_unchanged(supervisor_factory: Factory,

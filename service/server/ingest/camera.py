@@ -1,37 +1,45 @@
-"""``WS /ws/camera``: a browser sends its webcam as JPEG frames, the server estimates the pose and
-answers with angle frames on the same socket (the fallback for devices too weak to run MediaPipe).
+"""``WS /ws/camera``: a browser sends its webcam as JPEG frames, a worker process estimates the pose
+and the server answers with angle frames on the same socket (the fallback for devices too weak to
+run MediaPipe themselves).
 
 docs/protocol.md "Browser camera" is the reference for clients. Per connection:
 
-- Admission: at most ``settings.max_camera_streams`` connections hold a camera slot at once (each
-  costs most of a CPU core). The next is accepted, told why in an ``error`` and closed with 1013,
-  so that a browser can show the reason (a refused handshake reaches a page as a bare 1006). A
-  slot is held until the connection's estimator is closed.
-- One estimator (MediaPipe by default, built after the hello, ~0.5 s) in one dedicated thread:
-  the event loop never waits for it. Latest wins: a frame that arrives while the estimator is
-  busy replaces the one waiting (counted in ``dropped``), so an admitted stream is never slowed
-  by a backlog and the others never by it.
-- The result goes through the stream (``LiveStream.process``) like any other: the browser gets
-  the encoded angle frames as a subscriber of its own stream, viewers on ``/ws/streams/{id}``.
+- Admission: at most ``settings.max_camera_streams`` connections hold a camera slot at once; each
+  slot is one worker process (about a core and 200 MB while it runs). The next is accepted, told
+  why in an ``error`` and closed with 1013, so that a browser can show the reason (a refused
+  handshake reaches a page as a bare 1006). A slot is held until the connection's worker is gone.
+- The web process never builds an estimator: after the hello the connection starts its own
+  ``PushWorker`` (service/capture/supervisor.py: a ``"push"`` worker with its own ring, named
+  ``<instance>-cam<n>``), ~2.5 s while MediaPipe loads, then answers ``ready``.
+- One frame in flight: the newest JPEG is pushed when the worker has returned the previous
+  one. Latest wins: a frame that arrives meanwhile replaces the one waiting (counted in
+  ``dropped``), so an admitted stream is never slowed by a backlog and the others never by it.
+- The worker's result is read back from its ring and goes through the stream
+  (``LiveStream.process``) like any other: the browser gets the encoded angle frames as a
+  subscriber of its own stream, viewers on ``/ws/streams/{id}``. A frame the worker cannot
+  decode gets an ``error`` with its ``seq``. A worker that dies is restarted (the frame in
+  flight gets an ``error``, frames meanwhile wait, latest wins); after ``MAX_RESTARTS`` deaths
+  in one connection, or a restart that does not come back, the connection is closed with 1011
+  and the reason.
 """
 
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
-import contextlib
+import itertools
 import logging
 import time
-from collections.abc import Callable
-from typing import Any
 
-import cv2
-import numpy as np
 from fastapi import WebSocket
 
-from service.capture.estimators.base import Estimator
-from service.capture.push import check_jpeg
-from service.frames import ImageFrame, RotationFrame
+from service.capture.supervisor import (
+    PushWorker,
+    PushWorkerError,
+    check_jpeg,
+    push_instance,
+    sweep_push_rings,
+)
+from service.frames import RotationFrame, StreamInfo
 from service.server.access import Access
 from service.server.broadcast import CLOSE_TRY_AGAIN
 from service.server.ingest.decoders import FrameError, read_time, unpack_map
@@ -39,6 +47,7 @@ from service.server.ingest.hello import HelloError, parse_camera_hello
 from service.server.ingest.link import (
     CLOSE_SERVER_ERROR,
     IngestHub,
+    Link,
     Outcome,
     link_for,
     ready_message,
@@ -51,17 +60,20 @@ from service.server.ingest.link import (
 )
 from service.server.live import LiveStream
 
-__all__ = ["CameraDecoder", "serve_camera"]
+__all__ = ["CAMERA_ESTIMATOR", "MAX_RESTARTS", "CameraDecoder", "serve_camera"]
 
 log = logging.getLogger("jointangles.camera")
 
-EstimatorFactory = Callable[[], Estimator]
+#: What camera workers run: the browser camera's stream is the landmark rig's.
+CAMERA_ESTIMATOR = "mediapipe"
+#: Worker deaths one connection survives (each restart costs the model's start-up, ~2.5 s).
+MAX_RESTARTS = 3
+RESTART_TIMEOUT_S = 30.0  # a restarted worker that is not running by then ends the connection
+START_TIMEOUT_S = 60.0
+POLL_S = 0.002  # how often the ring is read while a frame is in flight
 
-
-def _mediapipe() -> Estimator:
-    from service.capture.estimators.mediapipe import MediaPipePoseEstimator
-
-    return MediaPipePoseEstimator()
+_workers = itertools.count(1)
+_swept: set[str] = set()  # instances whose crashed predecessors' rings this process removed
 
 
 class CameraDecoder:
@@ -81,49 +93,24 @@ class CameraDecoder:
         return bytes(doc["jpeg"]), t
 
 
-class _Worker:
-    """The connection's estimator in its own thread; ``run`` is called there only."""
-
-    def __init__(self, factory: EstimatorFactory) -> None:
-        self.factory = factory
-        self.estimator: Estimator | None = None
-        self.executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="camera")
-
-    def build(self) -> None:
-        self.estimator = self.factory()
-
-    def run(self, jpeg: bytes, t: float, index: int) -> tuple[RotationFrame, float] | str:
-        raw = cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
-        if raw is None:
-            return f"jpeg: {len(jpeg)} bytes do not decode as an image"
-        assert self.estimator is not None
-        start = time.perf_counter()
-        frame = self.estimator.estimate(ImageFrame(image=np.asarray(raw, dtype=np.uint8), t=t, index=index))
-        return frame, time.perf_counter() - start
-
-    def close(self) -> None:
-        if self.estimator is not None:
-            self.estimator.close()
-
-    async def call(self, fn: Callable[..., Any], *args: Any) -> Any:
-        return await asyncio.get_running_loop().run_in_executor(self.executor, fn, *args)
-
-    def shut(self, done: Callable[[], None]) -> None:
-        """Close the estimator after any estimate in progress, then call ``done`` (in the loop)."""
-        loop = asyncio.get_running_loop()
-
-        def closed(_: object) -> None:
-            with contextlib.suppress(RuntimeError):  # the loop is gone: the service is stopping
-                loop.call_soon_threadsafe(done)
-
-        future = self.executor.submit(self.close)
-        future.add_done_callback(closed)
-        self.executor.shutdown(wait=False)
+def _new_worker(base: str, estimator: str) -> tuple[PushWorker, StreamInfo]:
+    """A started worker and its stream info (blocking: run it in a thread)."""
+    if base not in _swept:
+        _swept.add(base)
+        removed = sweep_push_rings(base)
+        if removed:
+            log.warning("camera: removed rings left by a crashed service: %s", ", ".join(removed))
+    worker = PushWorker(push_instance(base, next(_workers)), estimator=estimator)
+    try:
+        return worker, worker.start(START_TIMEOUT_S)
+    except BaseException:
+        worker.close()
+        raise
 
 
 async def serve_camera(hub: IngestHub, websocket: WebSocket, ticket: str | None,
-                       factory: EstimatorFactory | None = None) -> None:
-    """``WS /ws/camera`` (see module docstring)."""
+                       estimator: str | None = None) -> None:
+    """``WS /ws/camera`` (see module docstring); ``estimator``: the workers' estimator spec."""
     access = await hub.authorize(websocket, ticket, "camera")
     if access is None:
         return
@@ -134,19 +121,29 @@ async def serve_camera(hub: IngestHub, websocket: WebSocket, ticket: str | None,
                      f"camera streams are at capacity ({cap}); try again later" if cap else
                      "the browser camera is disabled on this server (max_camera_streams = 0)")
         return
-    hub.camera_active += 1  # held until the estimator is closed (see _Worker.shut)
-    worker = _Worker(factory or _mediapipe)
+    hub.camera_active += 1  # held until the worker is gone (see _release)
+    worker: list[PushWorker] = []
+    try:
+        await _serve(hub, websocket, access, estimator or CAMERA_ESTIMATOR, worker)
+    finally:
+        _release(hub, worker[0] if worker else None)
 
-    def release() -> None:
+
+def _release(hub: IngestHub, worker: PushWorker | None) -> None:
+    """Stop the worker in a thread, then give the slot back (in the loop)."""
+    if worker is None:
+        hub.camera_active -= 1
+        return
+    loop = asyncio.get_running_loop()
+
+    def done(_: object) -> None:
         hub.camera_active -= 1
 
-    try:
-        await _serve(hub, websocket, access, worker)
-    finally:
-        worker.shut(release)
+    loop.run_in_executor(None, worker.close).add_done_callback(done)
 
 
-async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, worker: _Worker) -> None:
+async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, estimator: str,
+                 holder: list[PushWorker]) -> None:
     cfg, rt = hub.config, hub.runtime
     try:
         text = await receive_hello(websocket, cfg, cfg.max_camera_bytes)
@@ -157,13 +154,12 @@ async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, worker: _
         await refuse(websocket, exc.code, str(exc))
         return
     try:
-        await worker.call(worker.build)
-    except Exception as exc:
-        log.exception("camera: the estimator could not be built")
+        worker, info = await asyncio.to_thread(_new_worker, rt.settings.instance, estimator)
+    except (PushWorkerError, OSError, ValueError) as exc:
+        log.error("camera: the worker could not start: %s", exc)
         await refuse(websocket, CLOSE_SERVER_ERROR, f"the camera estimator could not start: {exc}")
         return
-    assert worker.estimator is not None
-    info = worker.estimator.info
+    holder.append(worker)
     try:
         stream_id = hub.claim(name, "camera")  # no await from here to register: nobody else claims it
     except HelloError as exc:
@@ -173,10 +169,11 @@ async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, worker: _
     link = link_for("camera", stream_id, access)
     decoder = CameraDecoder(cfg.max_camera_bytes)
     sub = stream.broadcaster.subscribe("msgpack")
-    pending: list[tuple[int, bytes, float]] = []  # at most one: the newest frame not yet estimated
+    pending: list[tuple[int, bytes, float]] = []  # at most one: the newest frame not yet pushed
     wake = asyncio.Event()
     hub.register(link, stream)
-    log.info("camera %s (table %s) opened by %s", stream_id, table.id, access.actor)
+    log.info("camera %s (table %s) opened by %s, worker ring %s", stream_id, table.id, access.actor,
+             worker.ring_name)
 
     async def receive_loop() -> Outcome:
         while True:
@@ -198,30 +195,42 @@ async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, worker: _
             wake.set()
 
     async def estimate_loop() -> None:
-        index = 0
+        inflight: tuple[int, float, float] | None = None  # (seq, t, when pushed)
+        down_since: float | None = None
         while True:
-            await wake.wait()
-            wake.clear()
+            if inflight is None and pending and worker.ready:
+                seq, jpeg, t = pending.pop()
+                try:
+                    worker.submit(jpeg, t)
+                except ValueError as exc:
+                    reject(link, sub, seq, str(exc))
+                    continue
+                inflight = (seq, t, time.perf_counter())
+            if inflight is not None:
+                result = worker.poll()
+                done = [f for f in result.frames if f.t == inflight[1]]
+                if done:
+                    _processed(worker, link, stream, done[0], inflight[2])
+                    inflight = None
+                elif result.failed:
+                    reject(link, sub, inflight[0], result.failed)
+                    inflight = None
+                await asyncio.sleep(POLL_S)
+                continue
+            if not worker.ready:
+                now = time.monotonic()
+                down_since = down_since or now
+                health = worker.health()
+                if health.restarts > MAX_RESTARTS or now - down_since > RESTART_TIMEOUT_S:
+                    await _close(websocket, f"the camera's estimator process failed "
+                                                 f"{health.restarts} times: {health.last_error}")
+                    return
+                await asyncio.sleep(0.05)
+                continue
+            down_since = None
             if not pending:
-                continue
-            seq, jpeg, t = pending.pop()
-            start = time.perf_counter()
-            try:
-                result = await worker.call(worker.run, jpeg, t, index)
-            except Exception:  # the estimator's fault, not the frame's: say so, keep the stream
-                log.exception("camera %s: the estimator failed on frame %d", stream_id, seq)
-                result = "the estimator failed on this frame"
-            if isinstance(result, str):
-                reject(link, sub, seq, result)
-                continue
-            frame, seconds = result
-            index += 1
-            link.processed += 1
-            link.estimate_s.append(seconds)
-            stream.process(frame)
-            link.handle_s.append(time.perf_counter() - start)
-            if pending:
-                wake.set()
+                wake.clear()
+                await wake.wait()
 
     try:
         await websocket.send_text(ready_message("camera", stream, info, table, cfg.max_camera_bytes,
@@ -233,5 +242,23 @@ async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, worker: _
     finally:
         stream.broadcaster.unsubscribe(sub)
         hub.unregister(link, stream)
-        log.info("camera %s closed: %d frames, %d estimated, %d dropped, %d rejected", stream_id,
-                 link.accepted, link.processed, link.dropped, link.rejected)
+        log.info("camera %s closed: %d frames, %d estimated, %d dropped, %d rejected, %d worker restarts",
+                 stream_id, link.accepted, link.processed, link.dropped, link.rejected, worker.restarts)
+
+
+def _processed(worker: PushWorker, link: Link, stream: LiveStream, frame: RotationFrame,
+               pushed: float) -> None:
+    """Count and publish the worker's frame; ``handle_s`` is push -> published, the worker's
+    report gives ``estimate_s`` (its median estimate time)."""
+    link.processed += 1
+    stream.process(frame)
+    link.handle_s.append(time.perf_counter() - pushed)
+    report = worker.health().report
+    if report is not None and report.estimate_ms is not None:
+        link.estimate_s.append(report.estimate_ms[0] / 1e3)
+
+
+async def _close(websocket: WebSocket, reason: str) -> None:
+    """End the connection from the server's side: an ``error`` (seq null), then 1011."""
+    log.error("camera: closing: %s", reason)
+    await refuse(websocket, CLOSE_SERVER_ERROR, reason)
