@@ -8,8 +8,10 @@ a replay source at 60 frames/s, ``examples/squat_soma.npz`` at 2x, table soma_ge
 once, the same frame layout and size at 60 Hz), in this one run:
 
 1. the server runs under uvicorn (uvloop, websockets-sansio, per-message deflate off, ping
-   10 s / 10 s, as ``python -m service serve`` runs it) in its own process pinned to
-   ``--server-core``; the service's replay worker is spawned from it and inherits that core;
+   10 s / 10 s, and the listening socket's 32 KiB SO_SNDBUF, ``SEND_BUFFER_BYTES`` in
+   service/__main__.py, which accepted sockets inherit: all as ``python -m service serve`` runs
+   it; both servers get the same buffer) in its own process pinned to ``--server-core``; the
+   service's replay worker is spawned from it and inherits that core;
 2. a load process pinned to ``--client-core`` (uvloop) opens the healthy clients and then the
    stalled ones (small SO_RCVBUF; they read the 101 response and never read again), waits
    ``--warmup`` s, then measures for ``--seconds`` s;
@@ -35,15 +37,15 @@ client got (a publisher that stalls for 5 frame periods publishes a burst into t
 (``gc.callbacks`` in the server process: count, full ones, longest pause). ``--gc-freeze``
 makes the server call ``gc.freeze()`` once started, to see what the start-up heap costs.
 
-Stalled clients: with the system's default buffers the kernel takes megabytes for a client
-that does not read (loopback send-buffer autotuning), minutes of a 13 KB/s stream, so a send
-never blocks for the service's 2 s and its 1013 rule does not fire; uvicorn's keepalive (ping
-every 10 s, 10 s timeout) closes them instead, with 1011, about 20 s after they connect. The
-table shows both: ``1013`` (the server's count of clients closed for not reading) and the close
-codes the stalled clients find when they finally read what was queued for them. Give the
-server's listening socket a small ``--server-sndbuf`` (e.g. 16384) to exercise the 1013 path:
-the server then counts the 1013 after a few seconds, but the close frame waits behind the
-unsent frames, so the stalled clients never see it (``clients`` stays up: see the report).
+Stalled clients: with production's 32 KiB send buffer (the default ``--server-sndbuf``) a
+client that does not read fills its buffers within seconds, a send blocks for the service's
+2 s and the server closes it with 1013; the close frame waits behind the unsent frames, so the
+stalled clients may never see it. The table shows both: ``1013`` (the server's own count of
+clients closed for not reading) and the close codes the stalled clients find when they finally
+read what was queued for them. ``--server-sndbuf 0`` leaves the system's default: the kernel
+then takes megabytes for a client that does not read (loopback send-buffer autotuning), minutes
+of a 13 KB/s stream, so the 1013 rule does not fire and uvicorn's keepalive (ping every 10 s,
+10 s timeout) closes them instead, with 1011, about 20 s after they connect.
 
 ``--client raw`` (default) timestamps frames in the protocol's ``data_received`` (a minimal
 RFC 6455 client); ``--client websockets`` uses the ``websockets`` asyncio client and
@@ -701,6 +703,9 @@ HEADER = ("server      N  fr/s  missing short  lat50   lat99  latmax  cap50   ca
 
 
 def main() -> None:
+    sys.path.insert(0, str(ROOT))
+    from service.__main__ import SEND_BUFFER_BYTES  # what python -m service sets on its listener
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clients", type=int, nargs="+", default=[10, 50, 200], help="healthy clients per run")
     ap.add_argument("--stalled", type=int, default=20, help="clients that never read")
@@ -714,8 +719,9 @@ def main() -> None:
     ap.add_argument("--server-core", type=int, default=0)
     ap.add_argument("--client-core", type=int, default=1)
     ap.add_argument("--stall-rcvbuf", type=int, default=1024, help="SO_RCVBUF of the stalled clients")
-    ap.add_argument("--server-sndbuf", type=int, default=0, help="SO_SNDBUF of the server's listening "
-                                                                 "socket (0: the system's default)")
+    ap.add_argument("--server-sndbuf", type=int, default=SEND_BUFFER_BYTES,
+                    help="SO_SNDBUF of the server's listening socket (default: production's, "
+                         f"{SEND_BUFFER_BYTES} bytes, service/__main__.py; 0: the system's default)")
     ap.add_argument("--gc-freeze", action="store_true",
                     help="diagnosis: the server process calls gc.freeze() once started")
     ap.add_argument("--logs", help="directory for the servers' stderr")
@@ -748,7 +754,8 @@ def main() -> None:
     n_angles = len(load_table("soma_gemx").channels)
     print(f"{os.cpu_count()} CPUs; server on core {args.server_core}, load on core {args.client_core}; "
           f"{args.stalled} stalled clients (SO_RCVBUF {args.stall_rcvbuf}); window {args.seconds:g} s "
-          f"after {args.warmup:g} s; client {args.client}; {n_angles} angles per frame", flush=True)
+          f"after {args.warmup:g} s; client {args.client}; {n_angles} angles per frame; server "
+          f"SO_SNDBUF {args.server_sndbuf or 'system default'}", flush=True)
     results: list[dict[str, Any]] = []
     if args.probe_seconds > 0:
         floor = probe_floor(args)
