@@ -53,6 +53,10 @@ class Settings:
                                 "keys only binds loopback (127.0.0.1 or ::1)")
         if self.max_camera_streams < 0:
             raise SettingsError(f"max_camera_streams: expected >= 0, got {self.max_camera_streams}")
+        if self.source == "push":  # pushed frames come from /ws/camera, each connection its own worker
+            raise SettingsError("source: 'push' is not a source of the service's own stream; a browser "
+                                "camera connects to /ws/camera and gets a worker of its own "
+                                "(--max-camera-streams)")
         self.filter_spec()  # validates filter and cutoff
 
     def filter_spec(self) -> FilterSpec:
@@ -95,7 +99,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", help="address to bind (default 127.0.0.1: loopback only)")
     p.add_argument("--port", type=int, help="port (default 8000)")
     p.add_argument("--source", help="auto (camera 0, else the demo clip), demo, a camera index or "
-                                    "/dev/video*, a file, an rtsp/http URL, push, replay:REC.npz")
+                                    "/dev/video*, a file, an rtsp/http URL, replay:REC.npz")
     p.add_argument("--estimator", help="mediapipe (default) or onnx:MANIFEST.json")
     p.add_argument("--table", help="calibration table overriding the estimator's own")
     p.add_argument("--filter", choices=("butterworth", "one_euro", "none"), help="live filter")

@@ -28,6 +28,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
 from service.server.protocol import decode_frame
+from service.server.settings import Settings, SettingsError
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUAT = ROOT / "examples" / "squat_soma.npz"
@@ -254,3 +255,9 @@ def _kill_mid_stream(server: Server, ws: ClientConnection, before: set[int]) -> 
         assert ack["dropped"] > 0  # frames that arrived while the worker restarted
     finally:
         webcam.close()
+
+
+def test_push_is_not_offered_as_the_service_s_own_source() -> None:
+    """``--source push`` used to start a worker that nothing fed; pushed frames are /ws/camera's."""
+    with pytest.raises(SettingsError, match=r"source: 'push' .* /ws/camera"):
+        Settings(source="push")
