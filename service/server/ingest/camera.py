@@ -30,7 +30,7 @@ import itertools
 import logging
 import time
 
-from fastapi import WebSocket
+from fastapi import APIRouter, WebSocket
 
 from service.capture.supervisor import (
     PushWorker,
@@ -46,6 +46,7 @@ from service.server.ingest.decoders import FrameError, read_time, unpack_map
 from service.server.ingest.hello import HelloError, parse_camera_hello
 from service.server.ingest.link import (
     CLOSE_SERVER_ERROR,
+    HubDep,
     IngestHub,
     Link,
     Outcome,
@@ -60,7 +61,7 @@ from service.server.ingest.link import (
 )
 from service.server.live import LiveStream
 
-__all__ = ["CAMERA_ESTIMATOR", "MAX_RESTARTS", "CameraDecoder", "serve_camera"]
+__all__ = ["CAMERA_ESTIMATOR", "MAX_RESTARTS", "CameraDecoder", "router", "serve_camera"]
 
 log = logging.getLogger("jointangles.camera")
 
@@ -71,6 +72,8 @@ MAX_RESTARTS = 3
 RESTART_TIMEOUT_S = 30.0  # a restarted worker that is not running by then ends the connection
 START_TIMEOUT_S = 60.0
 POLL_S = 0.002  # how often the ring is read while a frame is in flight
+
+router = APIRouter()
 
 _workers = itertools.count(1)
 _swept: set[str] = set()  # instances whose crashed predecessors' rings this process removed
@@ -106,6 +109,11 @@ def _new_worker(base: str, estimator: str) -> tuple[PushWorker, StreamInfo]:
     except BaseException:
         worker.close()
         raise
+
+
+@router.websocket("/ws/camera")
+async def ws_camera(websocket: WebSocket, hub: HubDep, ticket: str | None = None) -> None:
+    await serve_camera(hub, websocket, ticket)
 
 
 async def serve_camera(hub: IngestHub, websocket: WebSocket, ticket: str | None,
