@@ -37,6 +37,11 @@ def _files(folder: Path, pattern: str = "*") -> list[Path]:
     return sorted(p for p in folder.rglob(pattern) if p.is_file() and "__pycache__" not in p.parts)
 
 
+def _names(wheel: Path) -> set[str]:
+    with zipfile.ZipFile(wheel) as z:
+        return set(z.namelist())
+
+
 def _vendor_files() -> dict[str, list[Path]]:
     """URL name -> the files of the folder pages.py serves under /vendor/<name>/."""
     out = {}
@@ -71,7 +76,7 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_wheel_holds_the_code_and_the_data_the_service_reads(wheel: Path) -> None:
-    names = set(zipfile.ZipFile(wheel).namelist())
+    names = _names(wheel)
     expected = {
         "modules": [p for d in ("core", "service", "calibrations") for p in _files(ROOT / d, "*.py")],
         "pages": _files(WEB / "pages", "*.html"),
@@ -91,7 +96,7 @@ def test_wheel_holds_the_code_and_the_data_the_service_reads(wheel: Path) -> Non
 def test_wheel_holds_the_vendored_browser_libraries(wheel: Path) -> None:
     if not _vendor_installed():
         pytest.skip(f"browser libraries not installed ({vendor_missing()}); scripts/setup installs them")
-    names = set(zipfile.ZipFile(wheel).namelist())
+    names = _names(wheel)
     for name, paths in _vendor_files().items():
         assert paths, f"/vendor/{name}: its folder is empty"
         missing = [_rel(p) for p in paths if _rel(p) not in names]
