@@ -256,8 +256,9 @@ def skeleton_for(body_model: str) -> Skeleton:
 
 
 def shipped_tables() -> dict[str, Path]:
-    """Table id -> file for the tables in ``calibrations/``."""
-    return {p.stem: p for p in sorted(CALIBRATIONS_DIR.glob("*.json"))}
+    """Table id -> file for the tables in ``calibrations/`` (``joint_limits.json`` is not one:
+    ``core.limits``)."""
+    return {p.stem: p for p in sorted(CALIBRATIONS_DIR.glob("*.json")) if p.stem != "joint_limits"}
 
 
 def load_table(name_or_path: str | Path, *, skeleton: Skeleton | None = None) -> Table:
