@@ -8,7 +8,8 @@ recording and gives the same numbers. Per frame and joint (parent P, child C, si
    the pelvis (root) uses its world rotation with the heading removed (``core.pelvis``);
 2. swing-twist of ``R_motion`` about the table's ``e1``: ``c0`` = twist, ``c1, c2`` = swing
    rotation vector . ``e2``, ``e3``, in degrees; ``c0`` and the swing vector are unwrapped over
-   time so that no channel jumps by 360 degrees;
+   time so that no channel jumps by 360 degrees, and a row goes back to the principal branch
+   when a channel leaves its joint limits (``core.unwrap``, ``core.limits``);
 3. ``theta = s * (w . c) + delta`` per channel (``s`` the per-side sign);
 4. the causal filter of ``core.filters`` (Butterworth 6 Hz by default).
 
@@ -27,6 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from core.filters import FilterInfo, FilterSpec, filter_series, make_filter
+from core.limits import HALF_TURN, JointLimits, load_joint_limits
 from core.pelvis import (
     HeadingRemoval,
     PelvisSpec,
@@ -46,6 +48,7 @@ from core.rotations import (
     orthonormalize,
 )
 from core.tables import Channel, Table
+from core.unwrap import Bounds, BranchTracker, YawTracker, branch_series, yaw_series
 
 __all__ = ["AngleExtractor", "AngleFrame", "AngleSeries", "extract_batch", "joint_components"]
 
@@ -82,7 +85,7 @@ class _Plan:
     parent: NDArray[np.intp]  # [N] segment index of each row's parent (root: its own child)
     child: NDArray[np.intp]  # [N]
     kernel: AxisDecomposition  # decomposes Q @ rest_local^T about e1, projects on e2, e3
-    e23: Float  # [N, 3, 2]
+    bounds: Bounds  # the component channels' joint limits, for the unwrapping
     weights: Float  # [K, 3N] signed weights, one row per channel
     offsets: Float  # [K]
     needed: NDArray[np.intp]  # segment indices the table reads
@@ -95,10 +98,12 @@ class _Plan:
     yaw_channel: int | None
     yaw_sign: float
     yaw_offset: float
+    yaw_range: tuple[float, float]
     n_segments: int
 
 
-def _compile(table: Table, segments: Sequence[str], rest: Float, up: Float) -> _Plan:
+def _compile(table: Table, segments: Sequence[str], rest: Float, up: Float,
+             limits: JointLimits | None = None) -> _Plan:
     index = {name: i for i, name in enumerate(segments)}
     missing = [n for n in table.segment_names if n not in index]
     if missing:
@@ -112,6 +117,8 @@ def _compile(table: Table, segments: Sequence[str], rest: Float, up: Float) -> _
     weights = np.zeros((len(table.channels), 3 * n_rows))
     offsets = np.zeros(len(table.channels))
     root_row, yaw = None, None
+    bound_rows: list[int] = []
+    bound_channels: list[int] = []
     k = 0  # channel index, in table.channels order
     for joint in table.joints:
         for side in joint.sides:
@@ -136,15 +143,25 @@ def _compile(table: Table, segments: Sequence[str], rest: Float, up: Float) -> _
                 else:
                     weights[k, 3 * row : 3 * row + 3] = sign * np.asarray(ch.weights)
                     offsets[k] = ch.offset_deg
+                    bound_rows.append(row)
+                    bound_channels.append(k)
                 k += 1
     root_seg = child[root_row] if root_row is not None else 0
     needed = sorted({index[n] for n in table.segment_names})
     kernel = AxisDecomposition(e1, e2, e3, np.swapaxes(np.array(rest_local), -1, -2), degrees=True)
+    limits = limits or load_joint_limits()
+    names = [c.name for c in table.channels]
+    ranges = np.array([limits.ranges.get(names[i], HALF_TURN) for i in bound_channels]).reshape(-1, 2)
+    rows = np.array(bound_rows, dtype=np.intp)
+    cols = 3 * rows[:, None] + np.arange(3)
+    bounds = Bounds(row=rows, w=weights[bound_channels][np.arange(len(rows))[:, None], cols],
+                    offset=offsets[bound_channels], lo=ranges[:, 0].copy(), hi=ranges[:, 1].copy(),
+                    n_rows=n_rows)
     return _Plan(
         parent=np.array(parent, dtype=np.intp),
         child=np.array(child, dtype=np.intp),
         kernel=kernel,
-        e23=kernel.e23,
+        bounds=bounds,
         weights=weights,
         offsets=offsets,
         needed=np.array(needed, dtype=np.intp),
@@ -157,6 +174,7 @@ def _compile(table: Table, segments: Sequence[str], rest: Float, up: Float) -> _
         yaw_channel=None if yaw is None else yaw[0],
         yaw_sign=0.0 if yaw is None else yaw[1],
         yaw_offset=0.0 if yaw is None else yaw[2],
+        yaw_range=HALF_TURN if yaw is None else limits.ranges.get(names[yaw[0]], HALF_TURN),
         n_segments=len(segments),
     )
 
@@ -213,83 +231,6 @@ def _rest_and_up(
     return rest_arr, up_vec
 
 
-class _Unwrap:
-    """Continuity of the twist angles and swing vectors over time (degrees).
-
-    Twist: ``c0 + 360 k`` with the integer ``k`` stepped whenever the raw twist jumps by more
-    than half a turn. Swing: the rotation vector ``phi`` continues on the branch
-    ``phi + 360 m n`` (``n`` its direction) nearest the previous continued vector; the branch
-    can only change while a swing is beyond 90 degrees, so below that nothing is computed.
-    Restarts after a gap longer than ``max_gap_s``.
-    """
-
-    def __init__(self, max_gap_s: float, e23: Float) -> None:
-        self.max_gap_s = max_gap_s
-        self.e23 = e23
-        self.last_t = -math.inf
-        self.raw_twist = np.zeros(0)
-        self.k = np.zeros(0)
-        self.k_nonzero = False
-        self.swing = np.zeros(0)
-        self.swing_big = False
-
-    def update(self, t: float, c: Components) -> tuple[Float, Float]:
-        """Unwrapped ``(twist [N], proj [N, 2])`` for this frame's raw components."""
-        if t - self.last_t > self.max_gap_s:
-            self.k = np.zeros_like(c.twist)
-            self.k_nonzero = False
-            twist, proj, swing = c.twist, c.proj, c.swing
-            big = bool(c.angle.max() > 90.0)
-        else:
-            d = self.raw_twist - c.twist
-            if np.abs(d).max() >= 180.0:
-                self.k = self.k + np.rint(d / 360.0)
-                self.k_nonzero = bool(self.k.any())
-            twist = c.twist + 360.0 * self.k if self.k_nonzero else c.twist
-            big = bool(c.angle.max() > 90.0)
-            if big or self.swing_big:
-                swing, proj = _continue_swing(c.swing, c.angle, c.proj, self.swing, self.e23)
-                big = big or bool((np.linalg.norm(swing, axis=-1) > 90.0).any())
-            else:
-                swing, proj = c.swing, c.proj
-        self.last_t, self.raw_twist, self.swing, self.swing_big = t, c.twist, swing, big
-        return twist, proj
-
-
-def _continue_swing(
-    swing: Float, angle: Float, proj: Float, prev: Float, e23: Float
-) -> tuple[Float, Float]:
-    """Swing vectors ``[..., 3]`` on the branch nearest ``prev``, and their projections."""
-    a = angle[..., None]
-    n = np.where(a > 1e-9, swing / np.where(a > 1e-9, a, 1.0), 0.0)
-    shift = 360.0 * np.rint(np.einsum("...i,...i->...", prev - swing, n) / 360.0)[..., None]
-    return swing + shift * n, proj + shift * (n[..., None, :] @ e23)[..., 0, :]
-
-
-class _YawUnwrap:
-    """Continuity of the pelvis-rotation surrogate (``yaw + 360 k``); restarts after an
-    undefined value or a gap longer than ``max_gap_s``."""
-
-    __slots__ = ("k", "last_t", "max_gap_s", "raw")
-
-    def __init__(self, max_gap_s: float) -> None:
-        self.max_gap_s = max_gap_s
-        self.last_t = -math.inf
-        self.raw = math.nan
-        self.k = 0.0
-
-    def update(self, t: float, yaw: float) -> float:
-        if math.isnan(yaw):
-            self.raw = math.nan
-            return yaw
-        if math.isnan(self.raw) or t - self.last_t > self.max_gap_s:
-            self.k = 0.0
-        else:
-            self.k += round((self.raw - yaw) / 360.0)
-        self.last_t, self.raw = t, yaw
-        return yaw + 360.0 * self.k
-
-
 @dataclass(slots=True)
 class _Inputs:
     R: Float
@@ -313,6 +254,9 @@ class AngleExtractor:
         check_inputs: validate every rotation (finite, det > 0, orthonormal). Switch off only
             when the producer is known to emit valid rotations; shapes and times are always
             checked.
+        limits: the joint limits that keep the unwrapping on a plausible branch; default the
+            shipped ``calibrations/joint_limits.json``. A channel it does not list gets
+            ``[-180, 180]``.
 
     ``channels`` describes the outputs; ``update`` returns an ``AngleFrame`` per call.
     """
@@ -327,11 +271,12 @@ class AngleExtractor:
         filter: FilterSpec | None = None,
         pelvis: PelvisSpec | None = None,
         check_inputs: bool = True,
+        limits: JointLimits | None = None,
     ) -> None:
         self.table = table
         self.segments = tuple(segments)
         rest_arr, up_vec = _rest_and_up(table, self.segments, rest, up)
-        self._plan = _compile(table, self.segments, rest_arr, up_vec)
+        self._plan = _compile(table, self.segments, rest_arr, up_vec, limits)
         self.channels: tuple[Channel, ...] = table.channels
         self.filter_spec = filter or FilterSpec()
         self.pelvis_spec = pelvis or PelvisSpec()
@@ -344,8 +289,10 @@ class AngleExtractor:
     def reset(self) -> None:
         """Forget all history (filter, unwrapping, travel): the next frame starts afresh."""
         self._filter = make_filter(self.filter_spec, len(self.channels))
-        self._unwrap = _Unwrap(self.filter_spec.max_gap_s, self._plan.e23)
-        self._yaw_unwrap = _YawUnwrap(self.filter_spec.max_gap_s)
+        plan = self._plan
+        self._unwrap = BranchTracker(self.filter_spec.max_gap_s, plan.bounds)
+        self._yaw_unwrap = YawTracker(self.filter_spec.max_gap_s, plan.yaw_sign, plan.yaw_offset,
+                                      plan.yaw_range)
         self._travel = TravelDirection(self.pelvis_spec, self._up)
         self._last_t = -math.inf
 
@@ -378,8 +325,7 @@ class AngleExtractor:
         forward = inputs.R[plan.root_segment] @ plan.forward_local
         yaw = relative_yaw_deg((float(forward[0]), float(forward[1]), float(forward[2])),
                                velocity, self._up, self.pelvis_spec.min_speed_m_s)
-        yaw = self._yaw_unwrap.update(inputs.t, yaw)
-        return plan.yaw_sign * yaw + plan.yaw_offset
+        return self._yaw_unwrap.update(inputs.t, yaw)
 
     def _read(self, R: ArrayLike, t: float, root: ArrayLike | None) -> _Inputs:
         """Validate one frame's inputs; never raises, sets ``reason`` instead."""
@@ -458,6 +404,7 @@ def extract_batch(
     filter: FilterSpec | None = None,
     pelvis: PelvisSpec | None = None,
     check_inputs: bool = True,
+    limits: JointLimits | None = None,
 ) -> AngleSeries:
     """``AngleExtractor.update`` over a whole recording: ``R [T, J, 3, 3]``, ``t [T]``,
     optional ``root [T, 3]``; same arguments, same results, vectorised over time.
@@ -466,7 +413,7 @@ def extract_batch(
     per frame with the same reasons as the streaming path.
     """
     ex = AngleExtractor(table, segments=segments, rest=rest, up=up, filter=filter,
-                        pelvis=pelvis, check_inputs=check_inputs)
+                        pelvis=pelvis, check_inputs=check_inputs, limits=limits)
     plan, spec = ex._plan, ex.filter_spec
     R_arr = np.asarray(R, dtype=np.float64)
     t_arr = np.asarray(t, dtype=np.float64)
@@ -504,7 +451,7 @@ def extract_batch(
     every = len(vi) == T
     if len(vi):
         R_valid, t_valid = (R_arr, t_arr) if every else (R_arr[vi], t_arr[vi])
-        twist, proj = _unwrap_series(t_valid, _components(plan, R_valid), plan.e23, spec.max_gap_s)
+        twist, proj = branch_series(t_valid, _components(plan, R_valid), plan.bounds, spec.max_gap_s)
         theta_valid = _combine(plan, twist, proj)
         if plan.yaw_channel is not None:
             theta_valid[:, plan.yaw_channel] = _yaw_series(ex, t_valid, R_valid, root_arr, vi)
@@ -530,24 +477,6 @@ def _increasing(t: Float) -> tuple[Bool, Float]:
     return out, prev_max
 
 
-def _unwrap_series(t: Float, c: Components, e23: Float, max_gap_s: float) -> tuple[Float, Float]:
-    """``_Unwrap.update`` over the valid frames ``[T', N]``, restarting after long gaps."""
-    gaps = np.diff(t, prepend=-np.inf)
-    starts = np.flatnonzero(gaps > max_gap_s)
-    ends = np.append(starts[1:], len(t))
-    twist, proj, swing = c.twist.copy(), c.proj.copy(), c.swing.copy()
-    for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
-        steps = np.rint((c.twist[s : e - 1] - c.twist[s + 1 : e]) / 360.0)
-        k = np.cumsum(np.concatenate([np.zeros((1, c.twist.shape[1])), steps]), axis=0)
-        twist[s:e] = c.twist[s:e] + 360.0 * k
-        big = c.angle[s:e] > 90.0  # the swing branch can only change beyond 90 degrees
-        for row in np.flatnonzero(big.any(axis=0)).tolist():
-            for i in range(max(s + int(np.argmax(big[:, row])), s + 1), e):
-                swing[i, row], proj[i, row] = _continue_swing(
-                    c.swing[i, row], c.angle[i, row], c.proj[i, row], swing[i - 1, row], e23[row])
-    return twist, proj
-
-
 def _yaw_series(ex: AngleExtractor, t: Float, R: Float, root: Float | None,
                 frames: NDArray[np.intp]) -> Float:
     """``AngleExtractor._yaw`` over the valid frames, vectorised."""
@@ -559,12 +488,4 @@ def _yaw_series(ex: AngleExtractor, t: Float, R: Float, root: Float | None,
         velocity = travel_velocity_series(t, roots, ex.pelvis_spec, ex._up)
     forward = R[:, plan.root_segment] @ plan.forward_local
     yaw = relative_yaw_deg_array(forward, velocity, ex._up, ex.pelvis_spec.min_speed_m_s)
-    # unwrap: yaw + 360 k over runs of defined values without long gaps (see _YawUnwrap)
-    defined = ~np.isnan(yaw)
-    close = np.diff(t, prepend=-np.inf) <= ex.filter_spec.max_gap_s
-    prev_ok = np.concatenate(([False], defined[:-1])) & close
-    steps = np.where(defined & prev_ok, np.rint((np.roll(yaw, 1) - yaw) / 360.0), 0.0)
-    cum = np.cumsum(steps)
-    run_start = np.maximum.accumulate(np.where(defined & prev_ok, 0, np.arange(len(t))))
-    out: Float = plan.yaw_sign * (yaw + 360.0 * (cum - cum[run_start])) + plan.yaw_offset
-    return out
+    return yaw_series(t, yaw, ex.filter_spec.max_gap_s, plan.yaw_sign, plan.yaw_offset, plan.yaw_range)

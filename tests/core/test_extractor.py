@@ -108,21 +108,71 @@ def one_segment(segment: str, angle_deg: float, axis: tuple[float, float, float]
     return R
 
 
-@pytest.mark.parametrize(("segment", "channel", "top"), [
-    ("shank_r", "knee_angle_r", 400.0),  # knee flexion is the twist: more than a full turn
-    ("arm_r", "arm_flex_r", 300.0),  # shoulder flexion is a swing: past 180 degrees
+def wrap(x: np.ndarray) -> np.ndarray:
+    """Degrees onto (-180, 180]."""
+    return 180.0 - np.mod(180.0 - x, 360.0)
+
+
+@pytest.mark.parametrize(("segment", "channel", "offset", "top"), [
+    ("shank_r", "knee_angle_r", -100.0, 260.0),  # knee flexion is the twist: c0 passes its half-turn
+    ("arm_r", "arm_flex_r", -60.0, 230.0),  # shoulder flexion is a swing: c1 passes its half-turn
 ])
-def test_components_are_unwrapped_through_half_turns(segment: str, channel: str, top: float) -> None:
-    table = handmade.table()
+def test_components_are_unwrapped_through_half_turns(segment: str, channel: str, offset: float,
+                                                      top: float) -> None:
+    table = handmade.table(offsets={channel[:-2]: offset})  # theta = c + offset stays in its limits
     ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF)
     k = index(ex.channels, channel)
     angles = np.linspace(0, top, int(top) + 1)
     R = np.array([one_segment(segment, a) for a in angles])
     t = np.arange(len(angles)) / 100
     out = [ex.update(r, ti).angles[k] for r, ti in zip(R, t, strict=True)]
-    np.testing.assert_allclose(out, angles, atol=1e-9)
+    np.testing.assert_allclose(out, angles + offset, atol=1e-9)
     series = extract_batch(table, R, t, segments=handmade.SEGMENTS, filter=OFF)
-    np.testing.assert_allclose(series.angles[:, k], angles, atol=1e-9)
+    np.testing.assert_allclose(series.angles[:, k], angles + offset, atol=1e-9)
+
+
+@pytest.mark.parametrize(("segment", "channel", "top"), [
+    ("shank_r", "knee_angle_r", 400.0),  # limits [-30, 170]
+    ("arm_r", "arm_flex_r", 300.0),  # limits [-90, 180]
+])
+def test_a_channel_leaving_its_limits_goes_back_to_the_principal_branch(segment: str, channel: str,
+                                                                        top: float) -> None:
+    table = handmade.table()
+    ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF)
+    k = index(ex.channels, channel)
+    angles = np.linspace(0, top, int(top) + 1)
+    R = np.array([one_segment(segment, a) for a in angles])
+    t = np.arange(len(angles)) / 100
+    out = np.array([ex.update(r, ti).angles[k] for r, ti in zip(R, t, strict=True)])
+    series = extract_batch(table, R, t, segments=handmade.SEGMENTS, filter=OFF)
+    np.testing.assert_allclose(series.angles[:, k], out, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(wrap(out - angles), 0.0, atol=1e-9)  # the same rotation
+    assert np.all(np.abs(out) <= 180.0 + 1e-9)
+    np.testing.assert_allclose(out[angles > 181], angles[angles > 181] - 360.0, atol=1e-9)
+
+
+def sinusoid_poses(n: int, max_amplitude_deg: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """World rotation vectors ``A sin(2 pi f t + p)`` per segment and axis (as bench/extract.py)."""
+    r = np.random.default_rng(seed)
+    amp = np.radians(r.uniform(10.0, max_amplitude_deg, (12, 3)))
+    freq, phase = r.uniform(0.2, 1.5, (12, 3)), r.uniform(0.0, 2 * np.pi, (12, 3))
+    t = np.arange(n) / 60.0
+    return t, matrix_from_rotvec(amp * np.sin(2 * np.pi * freq * t[:, None, None] + phase))
+
+
+@pytest.mark.parametrize("amplitude", [60.0, 150.0])
+def test_streaming_equals_batch_on_deep_motion(amplitude: float) -> None:
+    table = load_table("soma_gemx")
+    segments = list(table.skeleton.roles.values())
+    rest = np.broadcast_to(np.eye(3), (len(segments), 3, 3))
+    t, R = sinusoid_poses(1500, amplitude)
+    t[700:] += 1.0  # a gap: restart
+    ex = AngleExtractor(table, segments=segments, rest=rest, filter=OFF)
+    stream = np.array([ex.update(r, ti).angles for r, ti in zip(R, t, strict=True)])
+    series = extract_batch(table, R, t, segments=segments, rest=rest, filter=OFF)
+    np.testing.assert_allclose(series.angles, stream, atol=1e-9, rtol=0)
+    comps = joint_components(table, R, segments=segments, rest=rest)
+    assert (np.linalg.norm(comps[..., 1:], axis=-1) > 90).any(), "deep: swings beyond 90 degrees"
 
 
 def noisy_recording(n: int = 600, seed: int = 1) -> dict:
