@@ -10,15 +10,23 @@ estimator's own (for MediaPipe and most image models: the camera's axes, x right
 z away from the camera). Times are float64 seconds: a monotonic clock read when a live frame was
 read, or the media timestamp for a file (continued across loops). Image keypoints are pixels of
 the unmirrored image the estimator saw, ``[K, 3]`` = (x, y, confidence 0..1).
+
+``stream_info_of`` and ``recording_of`` map a stream's layout to a ``core.io.recording.Recording``
+and back (replays, imports, offline processing and re-extraction of a stored session).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from core.io.recording import Recording
+
+if TYPE_CHECKING:
+    from core.tables import Table
 
 __all__ = ["ImageFrame", "RotationFrame", "StreamInfo"]
 
@@ -117,3 +125,24 @@ class RotationFrame:
         J = len(info.segments)
         return cls(info=info, t=t, R=np.full((J, 3, 3), np.nan), confidence=np.zeros(J),
                    valid=False, reason=reason, index=index)
+
+
+def stream_info_of(rec: Recording, *, estimator: str, table: Table, keypoints: bool = True) -> StreamInfo:
+    """The stream layout of ``rec`` read with ``table`` (its body model is the skeleton);
+    ``keypoints`` False leaves out the keypoint names (a stream that carries no keypoints)."""
+    up = None if rec.up is None else (float(rec.up[0]), float(rec.up[1]), float(rec.up[2]))
+    return StreamInfo(estimator=estimator, skeleton=table.body_model, table=table.id, segments=rec.segments,
+                      keypoint_names=rec.kp_names if keypoints else (), rest=rec.rest, up=up)
+
+
+def recording_of(info: StreamInfo, *, R: Float, t: Float, root: Float | None = None,
+                 keypoints: Float | None = None, confidence: Float | None = None,
+                 source: str = "") -> Recording:
+    """A ``Recording`` of frames in ``info``'s layout (segments, rest pose, up axis, table; the
+    keypoint names only with ``keypoints``), float64 as ``core`` expects."""
+    return Recording(
+        R=R, t=t, segments=info.segments, root=root,
+        rest=None if info.rest is None else np.asarray(info.rest, np.float64),
+        up=None if info.up is None else np.asarray(info.up, np.float64),
+        table=info.table or None, source=source, keypoints=keypoints,
+        kp_names=info.keypoint_names if keypoints is not None else (), confidence=confidence)

@@ -15,7 +15,7 @@ import numpy as np
 
 from core.io.recording import Recording, load_recording
 from core.tables import load_table
-from service.frames import RotationFrame, StreamInfo
+from service.frames import RotationFrame, stream_info_of
 
 __all__ = ["ReplayProducer"]
 
@@ -38,10 +38,7 @@ class ReplayProducer:
         self.recording = rec
         self.speed = speed
         self.loop = loop
-        self.info = StreamInfo(
-            estimator="replay", skeleton=tab.body_model, table=tab.id, segments=rec.segments,
-            keypoint_names=rec.kp_names, rest=rec.rest,
-            up=None if rec.up is None else (float(rec.up[0]), float(rec.up[1]), float(rec.up[2])))
+        self.info = stream_info_of(rec, estimator="replay", table=tab)
         dt = np.diff(rec.t)
         self._period = float(rec.t[-1] - rec.t[0] + (np.median(dt) if len(dt) else 1 / 30))
         self._i = 0

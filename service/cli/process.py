@@ -18,7 +18,7 @@ from core.io.recording import Recording
 from core.tables import Table, load_table
 from service.capture.estimators.base import Estimator
 from service.capture.sources import FileSource, SourceState
-from service.frames import RotationFrame
+from service.frames import RotationFrame, recording_of
 
 __all__ = ["ProcessResult", "estimate_file", "process_file", "recording_from_frames"]
 
@@ -62,22 +62,14 @@ def recording_from_frames(frames: list[RotationFrame], *, source: str = "") -> R
     K = len(info.keypoint_names)
     has_root = any(f.root is not None for f in frames)
     nan3 = np.full(3, np.nan)
-    return Recording(
-        R=np.stack([f.R for f in frames]),
-        t=np.array([f.t for f in frames]),
-        segments=info.segments,
+    return recording_of(
+        info, R=np.stack([f.R for f in frames]), t=np.array([f.t for f in frames]),
         root=np.stack([f.root if f.root is not None else nan3 for f in frames]) if has_root else None,
-        rest=info.rest,
-        up=None if info.up is None else np.array(info.up),
-        body_model=None,
-        table=info.table,
-        source=source,
         keypoints=np.stack([f.keypoints if f.keypoints is not None else np.full((K, 3), np.nan)
                             for f in frames]) if K else None,
-        kp_names=info.keypoint_names,
         confidence=np.stack([f.confidence if f.confidence is not None else np.zeros(len(info.segments))
                              for f in frames]),
-    )
+        source=source)
 
 
 def process_file(path: str | Path, estimator: Estimator, *, table: str | Table | None = None,

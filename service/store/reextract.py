@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from core.io.recording import Recording
+from service.frames import recording_of
 from service.store.base import Store
 
 __all__ = ["series_as_recording"]
@@ -24,12 +25,8 @@ def series_as_recording(store: Store, session_id: str) -> Recording:
     series = store.read_series(session_id)
     keypoints = series.keypoints if stream.keypoint_names else None
     source = str(session.provenance.get("source", ""))
-    return Recording(
-        R=series.R.astype(np.float64), t=series.t.copy(), segments=stream.segments,
+    return recording_of(
+        stream, R=series.R.astype(np.float64), t=series.t.copy(),
         root=None if series.root is None else series.root.astype(np.float64),
-        rest=None if stream.rest is None else np.asarray(stream.rest, np.float64),
-        up=None if stream.up is None else np.asarray(stream.up, np.float64),
-        source=f"jointangles session {session_id} ({stream.estimator}{'; ' + source if source else ''})",
-        table=stream.table or None,
         keypoints=None if keypoints is None else keypoints.astype(np.float64),
-        kp_names=stream.keypoint_names if keypoints is not None else ())
+        source=f"jointangles session {session_id} ({stream.estimator}{'; ' + source if source else ''})")

@@ -14,7 +14,7 @@ from core.extractor import extract_batch
 from core.filters import FilterSpec
 from core.io.recording import RecordingError, load_recording
 from core.tables import load_table
-from service.frames import StreamInfo
+from service.frames import stream_info_of
 from service.server.access import Access, requires
 from service.server.runtime import RuntimeDep
 from service.server.sessions.models import SessionOut, session_out, storable_text
@@ -79,9 +79,7 @@ def _import(store: Store, access: Access, body: bytes, *, subject: str, exercise
     session = store.create_session(subject=subject, exercise=exercise, notes=notes,
                                    consent={"given": True, "by": consent_by, "text": "confirmed on upload"},
                                    provenance=prov)
-    up = None if rec.up is None else (float(rec.up[0]), float(rec.up[1]), float(rec.up[2]))
-    info = StreamInfo(estimator="import", skeleton=tab.body_model, table=tab.id, segments=rec.segments,
-                      rest=rec.rest, up=up)
+    info = stream_info_of(rec, estimator="import", table=tab, keypoints=False)
     store.start_session(session.id, stream=info, channels=[c.name for c in raw.channels])
     for a in range(0, rec.n_frames, IMPORT_BATCH):
         b = min(a + IMPORT_BATCH, rec.n_frames)
