@@ -50,6 +50,7 @@ from tests.browser.chromium import (  # noqa: E402 - the repository root must be
     fake_camera_flags,
     y4m_from_video,
 )
+from tests.service.serving import free_port  # noqa: E402
 
 SQUAT = ROOT / "examples" / "squat_soma.npz"
 TICK = os.sysconf("SC_CLK_TCK")
@@ -59,12 +60,6 @@ def cpu_seconds(pid: int) -> float:
     """User + system CPU time of one process (all its threads, not its children)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / TICK
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def squats_60hz(path: Path) -> Path:

@@ -41,6 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from core.io.recording import load_recording, save_recording  # noqa: E402
+from tests.service.serving import free_port  # noqa: E402
 
 RECORDING = ROOT / "examples" / "squat_soma.npz"
 RATE_HZ = 60.0
@@ -55,12 +56,6 @@ def rss_mb(pid: int | None) -> float:
     except OSError:
         pass
     return float("nan")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def source_at(rate_hz: float, folder: Path) -> Path:
