@@ -190,9 +190,21 @@ class Webcam:
 
 @contextmanager
 def open_camera(server: Server, stream: str) -> Iterator[tuple[ClientConnection, dict[str, Any]]]:
-    with connect(f"ws://{server.addr}/ws/camera") as ws:
-        ws.send(json.dumps({"type": "hello", "protocol": 1, "stream": stream}))
-        yield ws, json.loads(ws.recv(timeout=60))
+    """A camera connection and its ``ready``; while the previous connection's slot is still being
+    given back (its worker stopping), the refusal at capacity is retried for up to 15 s."""
+    deadline = time.monotonic() + 15
+    while True:
+        with connect(f"ws://{server.addr}/ws/camera") as ws:
+            try:
+                ws.send(json.dumps({"type": "hello", "protocol": 1, "stream": stream}))
+                first = json.loads(ws.recv(timeout=60))
+            except ConnectionClosed:
+                first = None
+            if first is not None and first["type"] == "ready":
+                yield ws, first
+                return
+            assert time.monotonic() < deadline, f"no camera slot within 15 s: {first}"
+        time.sleep(0.2)
 
 
 def test_camera_frames_are_estimated_in_a_worker_process_that_leaves_nothing_behind(server: Server) -> None:
