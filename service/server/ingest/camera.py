@@ -5,7 +5,7 @@ run MediaPipe themselves).
 docs/protocol.md "Browser camera" is the reference for clients. Per connection:
 
 - Admission: at most ``settings.max_camera_streams`` connections hold a camera slot at once; each
-  slot is one worker process (about a core and 200 MB while it runs). The next is accepted, told
+  slot is one worker process (about a core and 300 MB resident). The next is accepted, told
   why in an ``error`` and closed with 1013, so that a browser can show the reason (a refused
   handshake reaches a page as a bare 1006). A slot is held until the connection's worker is gone.
 - The web process never builds an estimator: after the hello the connection starts its own
