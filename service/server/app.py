@@ -17,16 +17,15 @@ import logging
 from collections.abc import AsyncIterator
 from dataclasses import replace
 
-from fastapi import FastAPI, Request, WebSocket
+from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
-from service.capture.supervisor import WorkerSupervisor
-from service.capture.worker import WorkerConfig
+from service.capture.supervisor import WorkerConfig, WorkerSupervisor
 from service.server import health, metrics, pages, preview, streams, tickets
 from service.server.access import KeyVerifier, TicketBook
 from service.server.broadcast import Broadcaster
 from service.server.ingest import camera, ingest
-from service.server.ingest.link import HubDep, IngestHub
+from service.server.ingest.link import IngestHub
 from service.server.live import LiveStream, StreamExtractor
 from service.server.runtime import LIVE_STREAM, Runtime, StoreKeys
 from service.server.sessions import imports as session_imports
@@ -61,23 +60,14 @@ def create_app(*, settings: Settings, store: Store, source: WorkerConfig,
     app.state.runtime = runtime
     app.state.metrics = metrics.metrics_registry(runtime)
     _error_handlers(app)
-    for module in (health, metrics, streams, tickets, preview):
+    for module in (health, metrics, streams, tickets, preview, session_routes, session_imports, pages,
+                   ingest, camera):
         app.include_router(module.router)
-    app.include_router(session_routes.router)
-    app.include_router(session_imports.router)
-    app.include_router(pages.router)
     pages.serve_files(app)
-    app.include_router(ingest.router)
-    app.add_api_websocket_route("/ws/camera", _ws_camera)
     app.state.ingest = hub = IngestHub(runtime)
     hub.on_register = lambda link, stream: invite_stream_started(runtime, store, link.session, stream)
     hub.on_unregister = lambda link, stream: invite_stream_ended(runtime, store, link.session)
     return app
-
-
-async def _ws_camera(websocket: WebSocket, hub: HubDep, ticket: str | None = None) -> None:
-    # until service.server.ingest.camera has its own router
-    await camera.serve_camera(hub, websocket, ticket)
 
 
 async def _start(rt: Runtime) -> None:

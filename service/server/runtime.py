@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 from fastapi import Depends
 from starlette.requests import HTTPConnection
 
-from service.capture.worker import WorkerConfig
+from service.capture.supervisor import WorkerConfig
 from service.server.live import LiveStream
 from service.server.settings import Settings
 from service.store import Store
