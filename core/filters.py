@@ -346,12 +346,16 @@ class NoFilter(_Channels):
     """Pass-through (``--no-filter``); still tracks the sampling rate for the metadata."""
 
     def info(self) -> FilterInfo:
-        rate = None if self.rate.design is None else 1.0 / self.rate.design
-        return FilterInfo("none", None, None, rate, False, None, "unfiltered")
+        return _unfiltered_info(self.rate.design)
 
     def update(self, t: float, x: Float) -> Float:
         self.rate.observe(t)
         return np.array(x, dtype=np.float64, copy=True)
+
+
+def _unfiltered_info(design_period: float | None) -> FilterInfo:
+    rate = None if design_period is None else 1.0 / design_period
+    return FilterInfo("none", None, None, rate, False, None, "unfiltered")
 
 
 def make_filter(spec: FilterSpec, n_channels: int) -> ButterworthFilter | OneEuroFilter | NoFilter:
@@ -377,6 +381,10 @@ def filter_series(spec: FilterSpec, t: Float, x: Float) -> tuple[Float, FilterIn
     if x.ndim != 2 or t.shape != (x.shape[0],):
         raise ValueError(f"filter_series: expected t [T] and x [T, K], got {list(t.shape)} and "
                          f"{list(x.shape)}")
+    if spec.kind == "none":  # a copy; the rate plan (vectorised) gives the metadata's rate
+        periods, _ = _rate_plan(spec, t)
+        final = None if len(t) == 0 or math.isnan(periods[-1]) else float(periods[-1])
+        return x.copy(), _unfiltered_info(final)
     if spec.kind != "butterworth":
         f = make_filter(spec, x.shape[1])
         out = np.vstack([f.update(float(ti), xi) for ti, xi in zip(t, x, strict=True)]) if len(t) \

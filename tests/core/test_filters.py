@@ -39,7 +39,10 @@ def test_batch_equals_streaming_with_nan_channels_and_gaps() -> None:
     for spec in (FilterSpec(), FilterSpec(kind="one_euro"), FilterSpec(kind="none")):
         y, info = filter_series(spec, t, x)
         np.testing.assert_allclose(y, run(spec, t, x), atol=1e-9, rtol=0)
-        assert info.kind == spec.kind
+        streaming = make_filter(spec, x.shape[1])
+        for ti, xi in zip(t, x, strict=True):
+            streaming.update(float(ti), xi)
+        assert info == streaming.info()  # the same rate plan, so the same metadata
 
 
 def gap_signal() -> tuple[np.ndarray, np.ndarray]:

@@ -35,7 +35,7 @@ def test_open_source_builds_what_the_classifier_says(spec: str, cls: type) -> No
 
 @pytest.mark.parametrize("spec", ["", "  ", "ftp://host/walk.mp4"])
 def test_specs_that_cannot_be_meant_are_refused(spec: str) -> None:
-    with pytest.raises(ValueError, match="empty|unsupported URL scheme 'ftp'"):
+    with pytest.raises(ValueError, match=r"empty|unsupported URL scheme 'ftp'"):
         source_kind(spec)
 
 
