@@ -52,7 +52,7 @@ def parser() -> argparse.ArgumentParser:
     keys.add_argument("--name", default="", help="what the key is for (e.g. 'kiosk 2', 'Dr A')")
     keys.add_argument("--data-dir", type=Path, help="default: JOINTANGLES_DATA_DIR or ./data")
     run = sub.add_parser("run", help="live: worker process -> ring -> angles on the console")
-    run.add_argument("--source", default="demo",
+    run.add_argument("--source", default="demo", type=_console_source,
                      help="'demo' (bundled clip), a camera index or /dev/video*, a file, an rtsp/http "
                           "URL, or replay:REC.npz (default: demo)")
     run.add_argument("--estimator", default=DEFAULT_ESTIMATOR,
@@ -98,6 +98,14 @@ def _process(args: argparse.Namespace) -> None:
             print(f"raw estimator output -> {args.keypoints}")
 
 
+def _console_source(spec: str) -> str:
+    """``run --source``: any worker source but ``push``, which only ``/ws/camera`` connections feed."""
+    if spec.strip() == "push":
+        raise argparse.ArgumentTypeError("'push' frames come only from a browser on /ws/camera (each "
+                                         "connection gets its own worker in `serve`); nothing feeds it here")
+    return spec
+
+
 def _run(args: argparse.Namespace) -> None:
     from service.capture.worker import WorkerConfig
     from service.cli.console import run_console
@@ -136,7 +144,7 @@ def _serve(args: argparse.Namespace) -> None:
         print(settings.describe())
         return
     source = _source(settings)
-    live = is_live(source)  # a file, the demo or a replay loops; a camera, stream or push does not
+    live = is_live(source)  # a file, the demo or a replay loops; a camera or a stream does not
     config = WorkerConfig(source=source, estimator=settings.estimator, table=settings.table,
                           loop=not live)
     print(f"jointangles: {config.describe()}; http://{settings.host}:{settings.port}/", flush=True)
