@@ -58,7 +58,7 @@ def test_check_config_prints_the_settings(capsys: pytest.CaptureFixture[str]) ->
     assert "port = 8123" in out and "host = 127.0.0.1" in out and "source = demo" in out
 
 
-def test_the_console_refuses_a_push_source_that_nothing_would_feed(capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_console_refuses_a_push_source_nothing_feeds(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exit_:
         main(["run", "--source", "push"])
     assert exit_.value.code == 2 and "/ws/camera" in capsys.readouterr().err
