@@ -1,15 +1,52 @@
-"""Test helpers: the app under a real uvicorn on a loopback port, in a background thread."""
+"""Test helpers shared by the service tests: the app under a real uvicorn on a loopback port (in a
+background thread), a free port, unique instance names, waiting for a condition or a ready service."""
 
 from __future__ import annotations
 
+import itertools
+import os
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
+import httpx
 import uvicorn
 from fastapi import FastAPI
+
+#: A recorded consent, as the session routes require one.
+CONSENT = {"given": True, "by": "physio A", "text": "verbal consent, form 3b"}
+_count = itertools.count()
+
+
+def instance() -> str:
+    """An instance name unique to this test process (shared-memory names derive from it)."""
+    return f"x{os.getpid()}-{next(_count)}"
+
+
+def wait_for(predicate: Callable[[], bool], timeout: float, what: str, *, poll_s: float = 0.02) -> None:
+    """Return once ``predicate()`` is true; fail naming ``what`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def wait_ready(http: httpx.Client, timeout: float = 30.0) -> None:
+    """Wait until ``/health`` says ok and the service's own stream has produced a frame."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            body = http.get("/health").json()
+            if body["status"] == "ok" and body["streams"].get("live", {}).get("frames", 0) > 0:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+    raise AssertionError("the service did not become ready")
 
 
 def free_port() -> int:

@@ -37,7 +37,7 @@ from service.server.protocol import decode_frame
 from service.server.settings import Settings
 from service.store import InviteScope, SqliteStore
 from tests.service.serving import running
-from tests.service.test_landmark_rig import stick_figure
+from tests.service.stick_figures import stick_figure
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUAT = ROOT / "examples" / "squat_soma.npz"

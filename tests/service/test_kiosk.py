@@ -19,8 +19,7 @@ from service.server.app import create_app
 from service.server.sessions.rules import CREATED_BY, may_read_session, watched_session
 from service.server.settings import Settings
 from service.store import Role, SqliteStore
-from tests.service.serving import running
-from tests.service.test_sessions import CONSENT, instance, wait_ready
+from tests.service.serving import CONSENT, instance, running, wait_ready
 
 ROOT = Path(__file__).resolve().parents[2]
 WALK = ROOT / "examples" / "walk_soma.npz"

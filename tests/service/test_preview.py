@@ -11,7 +11,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import cv2
@@ -33,8 +33,8 @@ from service.shm import preview as pv
 from service.shm.preview import PreviewImage, PreviewReader, PreviewSlot, PreviewWriter, preview_name
 from service.shm.segments import Shm, shm_unlink
 from service.store import Role, SqliteStore
-from tests.service.serving import running
-from tests.service.test_landmark_rig import stick_figure
+from tests.service.serving import running, wait_for
+from tests.service.stick_figures import stick_figure
 
 _count = itertools.count()
 FRAME_KEYS = {"type", "seq", "t", "sent_ms", "age_ms", "valid", "reason", "reps", "angles"}
@@ -51,15 +51,6 @@ def settings(**kw: Any) -> Settings:
 
 def in_shm(name: str) -> bool:
     return os.path.exists(f"/dev/shm/{name}")
-
-
-def wait_for(predicate: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 # -- the slot alone -----------------------------------------------------------------------

@@ -8,7 +8,7 @@ import multiprocessing as mp
 import os
 import signal
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,21 +34,13 @@ from service.store import (
     series_as_recording,
 )
 from service.store.keys import Kdf
+from tests.service.serving import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUAT = ROOT / "examples" / "squat_soma.npz"
 INFO = StreamInfo(estimator="test", skeleton="SOMA", table="soma_gemx", segments=("a", "b"),
                   keypoint_names=("nose",))
 CHANNELS = ("c0", "c1", "c2")
-
-
-def wait_for(predicate: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.005)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 @pytest.fixture

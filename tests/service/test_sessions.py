@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import itertools
-import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,33 +18,14 @@ from service.capture.worker import WorkerConfig
 from service.server.app import create_app
 from service.server.settings import Settings
 from service.store import Role, SqliteStore
-from tests.service.serving import running
+from tests.service.serving import CONSENT, free_port, instance, running, wait_ready
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUAT = ROOT / "examples" / "squat_soma.npz"
-_count = itertools.count()
-CONSENT = {"given": True, "by": "physio A", "text": "verbal consent, form 3b"}
 
 
 def replay(speed: float) -> WorkerConfig:
     return WorkerConfig(source=f"replay:{SQUAT}", table="soma_gemx", replay_speed=speed, loop=True)
-
-
-def instance() -> str:
-    return f"x{os.getpid()}-{next(_count)}"
-
-
-def wait_ready(http: httpx.Client, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            body = http.get("/health").json()
-            if body["status"] == "ok" and body["streams"].get("live", {}).get("frames", 0) > 0:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.1)
-    raise AssertionError("the service did not become ready")
 
 
 def test_a_session_is_recorded_summarised_and_exported(store: SqliteStore) -> None:
@@ -123,12 +101,6 @@ def test_roles_and_the_audit_log(store: SqliteStore) -> None:
             ("delete", "key")} <= actions
     for key in keys.values():  # the log names key ids, never the secret
         assert all(key.split("_", 2)[2] not in e["actor"] for e in log)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def start_server(data: Path, port: int, inst: str) -> subprocess.Popen[bytes]:

@@ -28,6 +28,7 @@ from service.capture.worker import DEMO_CLIP, WorkerConfig
 from service.frames import RotationFrame
 from service.shm.ring_buffer import RingReader
 from tests.service.onnx_test_models import write_constant_estimator
+from tests.service.serving import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUAT = ROOT / "examples" / "squat_soma.npz"
@@ -37,15 +38,6 @@ FAST_BACKOFF = Backoff(initial=0.2, maximum=1.0)
 
 def instance() -> str:
     return f"t{os.getpid()}-{next(_count)}"
-
-
-def wait_for(predicate: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def collect(reader: RingReader, until: Callable[[list[RotationFrame]], bool], timeout: float
