@@ -255,14 +255,16 @@ def _kill_mid_stream(server: Server, ws: ClientConnection, before: set[int]) -> 
         killed_at = time.monotonic()
         deadline = killed_at + 60
         after: list[dict[str, Any]] = []
-        while len(after) < 20:  # frames sent after the kill come back: a new worker took over
-            assert time.monotonic() < deadline, "no frames after the worker was killed"
+        # frames sent after the kill come back with poses: a new worker took over. Counted as valid
+        # poses rather than a share of frames, since which clip frames (some with nobody fully in
+        # view) fall after the restart depends on timing.
+        while sum(f["valid"] for f in after) < 10:
+            assert time.monotonic() < deadline, f"no 10 poses after the worker was killed: {after}"
             frame = next_frame(ws, timeout=max(0.1, deadline - time.monotonic()))
             if webcam.sent.get(frame["t"], 0.0) > killed_at:
                 after.append(frame)
         (new_worker,) = server.workers() - before
         assert new_worker != worker
-        assert sum(f["valid"] for f in after) >= 0.8 * len(after)
         ack = next_text(ws, "ack")
         assert ack["dropped"] > 0  # frames that arrived while the worker restarted
     finally:
