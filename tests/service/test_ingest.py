@@ -22,11 +22,10 @@ import msgpack
 import numpy as np
 import pytest
 from fastapi import FastAPI
-from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 from core.extractor import extract_batch
-from core.io.recording import load_recording
 from core.rig.landmark_rig import SEGMENTS
 from core.tables import load_table
 from service.capture.worker import WorkerConfig
@@ -36,14 +35,21 @@ from service.server.ingest.link import IngestConfig, IngestHub
 from service.server.protocol import decode_frame
 from service.server.settings import Settings
 from service.store import InviteScope, SqliteStore
+from tests.service.ingest_clients import (
+    R32,
+    REC,
+    SQUAT,
+    closed_with,
+    landmark_frame,
+    next_text,
+    rot_frame,
+    soma_hello,
+)
 from tests.service.serving import running
 from tests.service.stick_figures import stick_figure
 
 ROOT = Path(__file__).resolve().parents[2]
-SQUAT = ROOT / "examples" / "squat_soma.npz"
 DEMO = ROOT / "service" / "assets" / "demo_walk.mp4"
-REC = load_recording(SQUAT)
-R32 = REC.R.astype("<f4")
 _count = itertools.count()
 
 
@@ -71,18 +77,6 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Fast
     store.close()
 
 
-def soma_hello(**kw: Any) -> dict[str, Any]:
-    doc = {"type": "hello", "protocol": 1, "kind": "rotations", "skeleton": "soma", "table": "soma_gemx",
-           "segments": list(REC.segments), "rest": np.asarray(REC.rest).tolist(), "up": None,
-           "estimator": "sam3d-test"}
-    return doc | kw
-
-
-def rot_frame(k: int, R: Any = None, **kw: Any) -> bytes:
-    doc = {"t": float(REC.t[k]), "R": (R32[k] if R is None else R).tobytes(), "root": None} | kw
-    return msgpack.packb(doc, use_bin_type=True)  # type: ignore[no-any-return]
-
-
 @contextmanager
 def open_ingest(addr: str, hello: dict[str, Any], path: str = "/ws/ingest",
                 ) -> Iterator[tuple[ClientConnection, dict[str, Any]]]:
@@ -91,29 +85,12 @@ def open_ingest(addr: str, hello: dict[str, Any], path: str = "/ws/ingest",
         yield ws, json.loads(ws.recv(timeout=30))
 
 
-def next_text(ws: ClientConnection, kind: str, timeout: float = 10.0) -> dict[str, Any]:
-    """The next JSON message of type ``kind`` (acks and angle frames in between are skipped)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        message = ws.recv(timeout=max(0.01, deadline - time.monotonic()))
-        if isinstance(message, str) and json.loads(message)["type"] == kind:
-            return json.loads(message)  # type: ignore[no-any-return]
-
-
 def next_frame(ws: ClientConnection, timeout: float = 10.0) -> dict[str, Any]:
     """The next binary angle frame (text messages in between are skipped)."""
     while True:
         message = ws.recv(timeout=timeout)
         if isinstance(message, bytes):
             return decode_frame(message)
-
-
-def closed_with(ws: ClientConnection) -> tuple[int | None, str]:
-    try:
-        while True:
-            ws.recv(timeout=10)
-    except ConnectionClosed as exc:
-        return (exc.rcvd.code, exc.rcvd.reason) if exc.rcvd else (None, "")
 
 
 def wait_for(condition: Any, timeout: float = 5.0) -> bool:
@@ -272,12 +249,6 @@ def test_oversize_messages_close_with_1009_and_a_taken_name_with_1013(server: tu
         assert closed_with(ws2)[0] == 1009
     with open_ingest(addr, soma_hello(stream="big")) as (_, ready):  # the name is free again
         assert ready["type"] == "ready"
-
-
-def landmark_frame(t: float, world: np.ndarray, **kw: Any) -> bytes:
-    doc = {"t": t, "world": np.asarray(world, dtype="<f4").tobytes(),
-           "visibility": np.full(33, 0.9, dtype="<f4").tobytes()} | kw
-    return msgpack.packb(doc, use_bin_type=True)  # type: ignore[no-any-return]
 
 
 def test_landmarks_ingest_returns_the_posed_angles(server: tuple[str, FastAPI]) -> None:
