@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import secrets
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -84,28 +85,32 @@ class _Ticket:
 
 
 class TicketBook:
-    """Single-use, path-bound, short-lived WebSocket tickets (kept in memory)."""
+    """Single-use, path-bound, short-lived WebSocket tickets (kept in memory). Thread-safe: tickets
+    are issued in the thread pool (``POST /api/tickets``) and redeemed on the loop."""
 
     def __init__(self, *, ttl_s: float = TICKET_TTL_S, clock: Callable[[], float] = time.monotonic) -> None:
         self.ttl_s = ttl_s
         self._clock = clock
         self._tickets: dict[str, _Ticket] = {}
+        self._lock = threading.Lock()
 
     def issue(self, access: Access, path: str) -> str:
-        self._expire()
         token = secrets.token_urlsafe(24)
-        self._tickets[token] = _Ticket(access, path, self._clock() + self.ttl_s)
+        with self._lock:
+            self._expire()
+            self._tickets[token] = _Ticket(access, path, self._clock() + self.ttl_s)
         return token
 
     def redeem(self, token: str | None, path: str) -> Access | None:
         """The ticket's access if it is valid for ``path``; it is used up either way."""
-        self._expire()
-        ticket = self._tickets.pop(token, None) if token else None
+        with self._lock:
+            self._expire()
+            ticket = self._tickets.pop(token, None) if token else None
         if ticket is None or ticket.path != path:
             return None
         return ticket.access
 
-    def _expire(self) -> None:
+    def _expire(self) -> None:  # with the lock held
         now = self._clock()
         for token in [t for t, v in self._tickets.items() if v.expires < now]:
             del self._tickets[token]
