@@ -20,7 +20,12 @@ kp_names   [K]          required with ``keypoints``: their names
 confidence [T, J]       optional: the estimator's per-segment confidence, 0..1
 ========== ============ ========================================================================
 
-Errors raise ``RecordingError`` naming the file and key.
+Errors raise ``RecordingError`` naming the file and key. ``load_recording(path, max_bytes=N)``
+reads only the archive's directory and each member's ``.npy`` header before loading anything: a
+recording whose members declare more than ``N`` bytes in all (uncompressed, ``shape x itemsize``),
+a member whose header declares more than the member holds, or an unknown member is refused
+(``RecordingTooLarge`` for the sizes) without decompressing it (a small zip can inflate to
+gigabytes).
 """
 
 from __future__ import annotations
@@ -32,7 +37,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Recording", "RecordingError", "load_recording", "save_recording"]
+__all__ = ["Recording", "RecordingError", "RecordingTooLarge", "check_members", "load_recording",
+           "save_recording"]
 
 Float = NDArray[np.float64]
 _KEYS = ("R", "t", "segments", "root", "rest", "up", "body_model", "table", "source",
@@ -41,6 +47,10 @@ _KEYS = ("R", "t", "segments", "root", "rest", "up", "body_model", "table", "sou
 
 class RecordingError(ValueError):
     """A recording file is unreadable or does not follow the format; names file and key."""
+
+
+class RecordingTooLarge(RecordingError):
+    """A recording's members declare more bytes than the caller allows (nothing was decompressed)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,9 +109,54 @@ def _validate(rec: Recording, doc: str) -> None:
         raise _fail(doc, "confidence", f"expected shape [{T}, {J}], got {list(rec.confidence.shape)}")
 
 
-def load_recording(path: str | Path) -> Recording:
-    """Read and validate a recording (``allow_pickle=False``: no code runs on load)."""
+def check_members(path: str | Path, max_bytes: int) -> None:
+    """Refuse ``path`` unless its members are known keys whose ``.npy`` headers declare at most
+    ``max_bytes`` in all, each no more than its member holds; reads the zip directory and the
+    headers only (``RecordingTooLarge`` for sizes, ``RecordingError`` otherwise)."""
     p = Path(path)
+    total = 0
+    try:
+        with zipfile.ZipFile(p) as z:
+            infos = z.infolist()
+            names = [i.filename.removesuffix(".npy") for i in infos]
+            unknown = sorted({n for n, i in zip(names, infos, strict=True)
+                              if n not in _KEYS or not i.filename.endswith(".npy")})
+            if unknown:
+                raise RecordingError(f"{p.name}: unknown key(s) {unknown}; known: {list(_KEYS)}")
+            if len(set(names)) != len(names):
+                raise RecordingError(f"{p.name}: a key appears more than once in the archive")
+            for key, info in zip(names, infos, strict=True):
+                total += info.file_size
+                if total > max_bytes:
+                    raise RecordingTooLarge(f"{p.name}: {key}: declares {info.file_size} bytes uncompressed "
+                                            f"({total} so far); the limit is {max_bytes} bytes in all")
+                with z.open(info) as f:
+                    version = np.lib.format.read_magic(f)
+                    if version == (1, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+                    elif version == (2, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+                    else:
+                        raise _fail(p.name, key, f"expected .npy format 1.0 or 2.0, got {version}")
+                declared = int(np.prod(shape, dtype=object)) * dtype.itemsize
+                if declared > info.file_size:
+                    raise RecordingTooLarge(f"{p.name}: {key}: shape {list(shape)} of {dtype} declares "
+                                            f"{declared} bytes, more than its member holds "
+                                            f"({info.file_size} bytes; the limit is {max_bytes} in all)")
+    except FileNotFoundError:
+        raise RecordingError(f"{p}: no such file") from None
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        if isinstance(exc, RecordingError):
+            raise
+        raise RecordingError(f"{p.name}: not a readable .npz recording ({exc})") from None
+
+
+def load_recording(path: str | Path, *, max_bytes: int | None = None) -> Recording:
+    """Read and validate a recording (``allow_pickle=False``: no code runs on load); with
+    ``max_bytes``, ``check_members`` first (for files from elsewhere: uploads)."""
+    p = Path(path)
+    if max_bytes is not None:
+        check_members(p, max_bytes)
     try:
         with np.load(p, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
