@@ -13,9 +13,12 @@
 - A patient's *invite* (``?invite=``, WebSockets only) acts as a ``device`` bound to its session.
 - ``no_auth`` (development, loopback only) lets every request act as ``admin``.
 
-``resolve_access`` is the one place a key, a ticket or an invite becomes an ``Access``;
-``requires`` (REST), ``key_access`` and ``websocket_access`` are its callers' front doors. Keys
-reach REST routes through FastAPI security schemes, so the OpenAPI schema declares them.
+``resolve_access`` is the one place a key, a ticket or an invite becomes an ``Access`` (from a
+thread); ``key_access`` is its async form for a key alone, used on the event loop; ``requires`` (REST)
+and ``websocket_access`` are the callers' front doors. Keys reach REST routes through FastAPI
+security schemes, so the OpenAPI schema declares them. Every key check goes through
+``Runtime.key_gate`` (service/server/keycache.py: scrypt in its own bounded threads, a short cache of
+verified keys, a budget of failed checks per key id and client address), never on the event loop.
 """
 
 from __future__ import annotations
@@ -32,12 +35,13 @@ from fastapi import Depends, HTTPException, Security, WebSocket
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from starlette.requests import HTTPConnection
 
+from service.server.keycache import key_id_of
 from service.server.runtime import Runtime, RuntimeDep
 from service.store import InviteScope
 
-__all__ = ["ROLES", "Access", "KeyDep", "KeyVerifier", "Role", "TicketBook", "allowed", "connection_key",
-           "header_key", "key_access", "key_id", "origin_allowed", "requires", "resolve_access",
-           "websocket_access"]
+__all__ = ["ROLES", "Access", "KeyDep", "KeyVerifier", "Role", "TicketBook", "allowed", "client_address",
+           "connection_key", "header_access", "header_key", "key_access", "key_id", "origin_allowed",
+           "requires", "resolve_access", "websocket_access"]
 
 Role = Literal["device", "clinician", "admin"]
 ROLES: tuple[Role, ...] = ("device", "clinician", "admin")
@@ -123,17 +127,26 @@ def origin_allowed(origin: str | None, allowed_origins: Iterable[str]) -> bool:
 
 def key_id(key: str) -> str:
     """The public part of a key for the audit log (``jak_<id>_<secret>`` -> ``<id>``), never the secret."""
-    parts = key.split("_")
-    return parts[1] if len(parts) >= 3 else "unknown"
+    return key_id_of(key)
+
+
+def _key_access(key: str, role: Role | None) -> Access | None:
+    return None if role is None else Access(role=role, actor=f"key:{key_id(key)}")
+
+
+def client_address(conn: HTTPConnection) -> str:
+    """The caller's address as uvicorn reports it (behind a trusted proxy: X-Forwarded-For), or ""."""
+    return conn.client.host if conn.client is not None else ""
 
 
 def resolve_access(rt: Runtime, *, key: str | None = None, ticket: str | None = None, path: str = "",
-                   invite: str | None = None,
-                   invite_scope: InviteScope = InviteScope.STREAM) -> Access | None:
+                   invite: str | None = None, invite_scope: InviteScope = InviteScope.STREAM,
+                   client: str | None = None) -> Access | None:
     """The caller's ``Access``, or None: from an ``invite`` (checked for ``invite_scope``) if one
     is given, else a ``ticket`` (spent, and valid only for ``path``), else an API ``key`` (or
     anyone, as admin, with ``no_auth``). The first credential given decides; others are ignored.
-    May query the store: call it from a thread in async code."""
+    ``client`` (the caller's address) selects the key's failure budget (``Runtime.key_gate``).
+    May query the store and wait for a key check: call it from a thread in async code."""
     if invite:
         found = rt.store.verify_invite(invite, scope=invite_scope)
         return None if found is None else Access(role="device", actor=f"invite:{found.id}",
@@ -144,8 +157,17 @@ def resolve_access(rt: Runtime, *, key: str | None = None, ticket: str | None = 
         return Access(role="admin", actor="no-auth")
     if not key:
         return None
-    role = rt.keys.verify_key(key)
-    return None if role is None else Access(role=role, actor=f"key:{key_id(key)}")
+    return _key_access(key, rt.key_gate.check_blocking(key, client))
+
+
+async def key_access(rt: Runtime, key: str | None, client: str | None) -> Access | None:
+    """``resolve_access`` for an API key alone, from the event loop: awaits the key gate without
+    blocking the loop or holding a thread of the shared pools."""
+    if rt.settings.no_auth:
+        return Access(role="admin", actor="no-auth")
+    if not key:
+        return None
+    return _key_access(key, await rt.key_gate.check(key, client))
 
 
 _BEARER = HTTPBearer(auto_error=False, description="an API key: `Authorization: Bearer <key>`")
@@ -171,9 +193,9 @@ def header_key(bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_
 KeyDep = Annotated[str | None, Depends(header_key)]
 
 
-def key_access(rt: RuntimeDep, key: KeyDep) -> Access | None:
+async def header_access(conn: HTTPConnection, rt: RuntimeDep, key: KeyDep) -> Access | None:
     """A FastAPI dependency: the caller's access by its key headers, or None (no valid key)."""
-    return resolve_access(rt, key=key)
+    return await key_access(rt, key, client_address(conn))
 
 
 def requires(action: str | None) -> Any:
@@ -186,7 +208,7 @@ def requires(action: str | None) -> Any:
     if action is not None and action not in PERMISSIONS:
         raise ValueError(f"requires: unknown action {action!r}; expected one of {sorted(PERMISSIONS)}")
 
-    def dependency(access: Annotated[Access | None, Depends(key_access)]) -> Access:
+    async def dependency(access: Annotated[Access | None, Depends(header_access)]) -> Access:
         if access is None:
             raise HTTPException(401, "an API key is required (Authorization: Bearer <key>)")
         if action is not None and not allowed(access.role, action):
@@ -219,8 +241,10 @@ async def websocket_access(rt: Runtime, websocket: WebSocket, ticket: str | None
             await websocket.close(code=1008, reason="the invite is not valid for this stream")
             return None
         return access
-    key = None if ticket else await connection_key(websocket)
-    access = await asyncio.to_thread(resolve_access, rt, key=key, ticket=ticket, path=websocket.url.path)
+    if ticket:
+        access = await asyncio.to_thread(resolve_access, rt, ticket=ticket, path=websocket.url.path)
+    else:  # the key gate, awaited here: no thread waits while scrypt runs
+        access = await key_access(rt, await connection_key(websocket), client_address(websocket))
     if access is None or not (allowed(access.role, action) or (
             watching and session_id is not None and may_watch is not None
             and await asyncio.to_thread(may_watch, access, session_id))):

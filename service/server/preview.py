@@ -22,7 +22,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import Response, StreamingResponse
 
-from service.server.access import KeyDep, allowed, resolve_access
+from service.server.access import KeyDep, allowed, client_address, resolve_access
 from service.server.runtime import Runtime, RuntimeDep
 from service.shm.preview import PreviewImage, PreviewReader
 
@@ -69,7 +69,8 @@ async def preview_snapshot(request: Request, rt: RuntimeDep, key: KeyDep,
 
 async def _reader(rt: Runtime, request: Request, key: str | None, ticket: str | None) -> PreviewReader:
     """Check access (401/403), then that the preview is on (404); a reader of the slot."""
-    access = await asyncio.to_thread(resolve_access, rt, key=key, ticket=ticket, path=request.url.path)
+    access = await asyncio.to_thread(resolve_access, rt, key=key, ticket=ticket, path=request.url.path,
+                                     client=client_address(request))
     if access is None:
         raise HTTPException(401, "a valid ticket (?ticket=, from POST /api/tickets for this path) "
                                  "or an API key (Authorization: Bearer <key>) is required")

@@ -2,7 +2,9 @@
 
 A handler asks for the runtime with ``rt: RuntimeDep`` (``Depends(get_runtime)``); it takes an
 ``HTTPConnection``, so HTTP and WebSocket routes use the same dependency and nothing imports
-``service.server.app``. ``StoreKeys`` verifies API keys against the store (salted hashes).
+``service.server.app``. ``StoreKeys`` verifies API keys against the store (salted hashes);
+``Runtime.key_gate`` puts every key check behind a short cache, a failure budget and its own threads
+(service/server/keycache.py): ``rt.key_gate.invalidate(key_id)`` when a key is revoked.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from fastapi import Depends
 from starlette.requests import HTTPConnection
 
 from service.capture.supervisor import WorkerConfig
+from service.server.keycache import KeyGate
 from service.server.live import LiveStream
 from service.server.settings import Settings
 from service.store import Store
@@ -44,7 +47,8 @@ class StoreKeys:
 class Runtime:
     """What the lifespan starts and the routes share: settings, store, keys, tickets, the live
     streams (by id; ``LIVE_STREAM`` is the service's own source), active recordings (by session id).
-    ``create_app`` builds it; the lifespan fills ``supervisor``, ``streams`` and ``tasks``."""
+    ``create_app`` builds it; the lifespan fills ``supervisor``, ``streams`` and ``tasks``.
+    ``key_gate`` (built from ``keys``) is how keys are checked: never call ``keys`` directly."""
 
     settings: Settings
     source: WorkerConfig
@@ -55,6 +59,10 @@ class Runtime:
     supervisor: WorkerSupervisor | None = None
     streams: dict[str, LiveStream] = field(default_factory=dict)
     tasks: list[asyncio.Task[Any]] = field(default_factory=list)
+    key_gate: KeyGate[Role] = field(init=False)  # keys.verify_key behind a cache and a failure budget
+
+    def __post_init__(self) -> None:
+        self.key_gate = KeyGate(self.keys.verify_key)
 
 
 def get_runtime(conn: HTTPConnection) -> Runtime:
