@@ -21,6 +21,8 @@ estimator's raw output as a ``.npz`` recording that ``python -m core.extract`` c
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import socket
 import sys
 from collections.abc import Sequence
@@ -33,6 +35,7 @@ from core.io.recording import RecordingError, save_recording
 from core.tables import SchemaError
 from service.assets import DEMO_CLIP
 from service.capture.estimators import DEFAULT_ESTIMATOR, EstimatorError, create_estimator
+from service.logs import install_redaction, redact_text
 from service.server.settings import Settings, SettingsError, add_arguments, settings_from
 from service.source_spec import is_live
 
@@ -147,7 +150,8 @@ def _serve(args: argparse.Namespace) -> None:
     live = is_live(source)  # a file, the demo or a replay loops; a camera or a stream does not
     config = WorkerConfig(source=source, estimator=settings.estimator, table=settings.table,
                           loop=not live)
-    print(f"jointangles: {config.describe()}; http://{settings.host}:{settings.port}/", flush=True)
+    started = f"jointangles: {config.describe()}; http://{settings.host}:{settings.port}/"
+    print(redact_text(started), flush=True)  # a source URL's password never reaches the console
     if settings.preview:
         print("preview on: clinician/admin pages may watch the camera (GET /api/preview.mjpg)", flush=True)
     store = SqliteStore(settings.data_dir)
@@ -157,22 +161,46 @@ def _serve(args: argparse.Namespace) -> None:
         server = uvicorn.Server(uvicorn.Config(
             app, log_level=settings.log_level, ws_per_message_deflate=False, ws_max_size=1 << 20,
             ws_ping_interval=10.0, ws_ping_timeout=10.0, timeout_graceful_shutdown=5))
+        _log_without_secrets()  # after uvicorn.Config, which (re)configures uvicorn's loggers
         server.run(sockets=[_listen(settings.host, settings.port)])
     finally:
         store.close()
 
 
+def _log_without_secrets() -> None:
+    """Every log line through ``service.logs.RedactingFilter``: the app's (root, which gets a
+    stderr handler for warnings if it has none) and uvicorn's, its access log included."""
+    root = logging.getLogger()
+    if not root.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(levelname)s:     %(name)s: %(message)s"))
+        root.addHandler(handler)
+    install_redaction()
+
+
+#: Where the first start writes the first admin key (owner-only), inside the data directory.
+FIRST_KEY_FILENAME = "first-admin-key.txt"
+
+
 def _first_key(store: object, settings: Settings) -> None:
-    """On a fresh data directory (no keys at all), make one admin key and show it once."""
+    """On a fresh data directory (no keys at all), make one admin key and write it to
+    ``<data dir>/first-admin-key.txt`` (mode 0600); print the file's path, never the key (stdout
+    ends up in journald and CI logs)."""
     from service.store import Role, SqliteStore
 
     assert isinstance(store, SqliteStore)
     if settings.no_auth or store.list_api_keys():
         return
     record, key = store.create_api_key(name="first admin (created at first start)", role=Role.ADMIN)
-    print(f"No API keys existed in {settings.data_dir}: created admin key {record.id}. It is shown once;\n"
-          f"keep it, and make per-person keys with 'python -m service keys create --role clinician':\n"
-          f"    {key}", flush=True)
+    path = Path(store.data_dir) / FIRST_KEY_FILENAME
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        os.fchmod(f.fileno(), 0o600)  # also when an older file was there
+        f.write(key + "\n")
+    print(f"No API keys existed in {settings.data_dir}: created admin key {record.id}, written to\n"
+          f"    {path}\n"
+          f"(owner-only). Keep it somewhere safe and delete the file; make per-person keys with\n"
+          f"'python -m service keys create --role clinician'.", flush=True)
 
 
 #: Kernel send buffer of each connection (accepted sockets inherit it from the listener). Angle

@@ -6,6 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter
 
+from service.logs import redact_text
 from service.server.runtime import RuntimeDep
 
 __all__ = ["router"]
@@ -24,9 +25,9 @@ def health(rt: RuntimeDep) -> dict[str, Any]:
     return {
         "status": "ok" if ok else "degraded",
         "worker": None if h is None else {"state": h.state.value, "restarts": h.restarts,
-                                          "last_error": h.last_error, "pid": h.pid},
+                                          "last_error": redact_text(h.last_error), "pid": h.pid},
         "source": None if source is None else {
-            "state": source.state.value, "last_error": source.last_error,
+            "state": source.state.value, "last_error": redact_text(source.last_error),
             "since_last_frame_s": source.since_last_frame},
         "streams": {sid: {"frames": s.frames_in, "clients": len(s.broadcaster.subscribers)}
                     for sid, s in rt.streams.items()},

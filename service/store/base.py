@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import enum
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Generic, Protocol, TypeVar
@@ -32,6 +33,7 @@ from service.frames import StreamInfo
 
 __all__ = [
     "MAX_PAGE",
+    "SUBJECT_RULE",
     "ApiKey",
     "AuditEntry",
     "ErasureReport",
@@ -50,6 +52,7 @@ __all__ = [
     "StoreError",
     "StoreUnavailableError",
     "Summary",
+    "check_subject",
     "check_transition",
 ]
 
@@ -333,7 +336,9 @@ class Invite:
 @dataclass(frozen=True, slots=True)
 class AuditEntry:
     """Who (``actor``, e.g. ``key:<id>``) did what (``action``, e.g. ``read``, ``export``,
-    ``delete``, ``erase_subject``) to which session or subject, when (Unix seconds)."""
+    ``delete``, ``erase_subject``) to which session or subject, when (Unix seconds).
+    ``subject`` is the pseudonym's keyed hash (32 hex digits of HMAC-SHA256), never the pseudonym,
+    so the trail outlives the subject's erasure without identifying them."""
 
     id: int
     at: float
@@ -346,12 +351,29 @@ class AuditEntry:
 
 @dataclass(frozen=True, slots=True)
 class ErasureReport:
-    """What ``erase_subject`` removed, and the audit entry that records it."""
+    """What ``erase_subject`` removed, the audit entry that records it, and whether the WAL was
+    checkpointed and truncated afterwards (False: readers kept it busy; it completes later)."""
 
     subject: str
     session_ids: tuple[str, ...]
     n_frames: int
     audit_id: int
+    wal_checkpointed: bool = True
+
+
+#: What a new pseudonym may be: it fits a URL path segment, a file name and a log line as is.
+SUBJECT_RULE = "expected 1-64 characters of A-Z a-z 0-9 . _ -"
+_SUBJECT = re.compile(r"[A-Za-z0-9._-]{1,64}")
+
+
+def check_subject(value: object) -> str:
+    """A new session's pseudonym (surrounding blanks stripped); ``ValueError`` naming the rule.
+    Lookups and erasure take any stored text (sessions from before the rule keep theirs)."""
+    text = value.strip() if isinstance(value, str) else value
+    if not isinstance(text, str) or not _SUBJECT.fullmatch(text):
+        shown = type(value).__name__ if not isinstance(value, str) else repr(value[:80])
+        raise ValueError(f"subject: {SUBJECT_RULE}, got {shown}")
+    return text
 
 
 def check_text(name: str, value: object, *, max_len: int, required: bool = False) -> str:
@@ -388,7 +410,8 @@ class Store(Protocol):
     # -- sessions -------------------------------------------------------------------------
     def create_session(self, *, subject: str, exercise: str = "", notes: str = "",
                        consent: Mapping[str, Any], provenance: Mapping[str, Any]) -> Session:
-        """A new CREATED session for the subject's pseudonym (1..64 characters)."""
+        """A new CREATED session for the subject's pseudonym (``check_subject``: 1-64 characters
+        of A-Z a-z 0-9 . _ -; ``ValueError`` naming the rule otherwise)."""
         ...
 
     def get_session(self, session_id: str) -> Session:
@@ -475,18 +498,20 @@ class Store(Protocol):
     # -- audit log and erasure ------------------------------------------------------------
     def audit(self, *, actor: str, action: str, session_id: str | None = None,
               subject: str | None = None, detail: Mapping[str, Any] | None = None) -> AuditEntry:
-        """Append to the audit log (append-only: nothing deletes from it)."""
+        """Append to the audit log (append-only: nothing deletes from it). ``subject`` is kept
+        only as a keyed hash (``AuditEntry.subject``), never as the pseudonym."""
         ...
 
     def list_audit(self, *, actor: str | None = None, action: str | None = None,
                    session_id: str | None = None, subject: str | None = None,
                    limit: int = 100, offset: int = 0) -> Page[AuditEntry]:
-        """Newest first."""
+        """Newest first; ``subject`` is a pseudonym, matched through its keyed hash."""
         ...
 
     def erase_subject(self, subject: str, *, actor: str) -> ErasureReport:
         """Delete every session of ``subject`` with series, summaries and invites, and log it,
-        in one transaction; the audit log is kept."""
+        in one transaction; the audit log is kept (it holds only the pseudonym's keyed hash).
+        Takes any stored pseudonym, also one from before ``check_subject``."""
         ...
 
     def close(self) -> None: ...

@@ -10,8 +10,10 @@ checkpoint may be rolled back, but the database stays consistent. ``synchronous=
 fsyncs every commit (durable against power loss, a few ms more per batch).
 
 Erasure. ``secure_delete`` is on (deleted content is overwritten with zeros) and
-``erase_subject`` checkpoints and truncates the WAL afterwards, so an erased subject's data
-does not linger in the files (the audit log keeps the pseudonym and session ids).
+``erase_subject`` checkpoints and truncates the WAL afterwards (retried while readers keep it
+busy; ``ErasureReport.wal_checkpointed`` says whether it completed), so an erased subject's data
+does not linger in the files. The audit log keeps the session ids and only a keyed hash of the
+pseudonym (``service.store.subject_key``; the key is a file beside the database, not in it).
 
 Threads. Each thread gets its own connection (``threading.local``; a dead thread's is closed
 when the next one opens), so calls from a thread pool run concurrently: readers never block
@@ -59,6 +61,7 @@ from service.store.base import (
     StoreUnavailableError,
     Summary,
     check_page,
+    check_subject,
     check_text,
     check_time,
     check_transition,
@@ -75,6 +78,7 @@ from service.store.codec import (
 )
 from service.store.keys import DEFAULT_KDF, Kdf, new_secret
 from service.store.migrate import Migration, load_migrations, migrate
+from service.store.subject_key import load_or_create_key, subject_ref
 
 __all__ = ["DB_FILENAME", "SqliteStore", "StoreState"]
 
@@ -116,11 +120,15 @@ class SqliteStore:
         busy_timeout_s: how long a writer waits for another one before giving up.
         kdf: scrypt parameters for new keys and invites (existing hashes keep theirs).
         migrations: the schema migrations (default: ``service/store/migrations``).
+        subject_key: the audit log's 32-byte pseudonym hashing key (default: the data
+            directory's ``audit-subject.key``, created on first use).
+        checkpoint_tries: how often erasure tries the WAL checkpoint while readers keep it busy.
     """
 
     def __init__(self, data_dir: str | Path, *, clock: Callable[[], float] = time.time,
                  synchronous: Literal["NORMAL", "FULL"] = "NORMAL", busy_timeout_s: float = 5.0,
-                 kdf: Kdf = DEFAULT_KDF, migrations: list[Migration] | None = None) -> None:
+                 kdf: Kdf = DEFAULT_KDF, migrations: list[Migration] | None = None,
+                 subject_key: bytes | None = None, checkpoint_tries: int = 5) -> None:
         if synchronous not in ("NORMAL", "FULL"):
             raise ValueError(f"synchronous: expected 'NORMAL' or 'FULL', got {synchronous!r}")
         if not (math.isfinite(busy_timeout_s) and busy_timeout_s >= 0):
@@ -135,6 +143,10 @@ class SqliteStore:
         self.applied: list[int] = []  # migrations applied by this open
         self.schema_version = 0
         self.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        if subject_key is not None and len(subject_key) != 32:
+            raise ValueError(f"subject_key: expected 32 bytes, got {len(subject_key)}")
+        self._subject_key = load_or_create_key(self.data_dir) if subject_key is None else subject_key
+        self._checkpoint_tries = max(1, int(checkpoint_tries))
         with contextlib.suppress(FileExistsError):  # an empty file is an empty database;
             os.close(os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))  # mode 0600
         try:
@@ -168,6 +180,7 @@ class SqliteStore:
                 conn.row_factory = sqlite3.Row
                 for pragma in (f"synchronous={self._sync}", "foreign_keys=ON", "secure_delete=ON"):
                     conn.execute(f"PRAGMA {pragma}")
+                conn.create_function("subject_ref", 1, self._subject_ref_sql, deterministic=True)
             with self._lock:  # a pool's threads come and go: close the connections of dead ones
                 dead = [c for t, c in self._conns if not t.is_alive()]
                 self._conns = [(t, c) for t, c in self._conns if t.is_alive()]
@@ -176,6 +189,13 @@ class SqliteStore:
                 old.close()
             self._local.conn = conn
         return conn
+
+    def _ref(self, subject: str | None) -> str | None:
+        """What audit rows hold for ``subject``: its keyed hash (None stays None)."""
+        return None if subject is None else subject_ref(self._subject_key, subject)
+
+    def _subject_ref_sql(self, subject: object) -> str | None:
+        return None if subject is None else subject_ref(self._subject_key, str(subject))
 
     @contextlib.contextmanager
     def _tx(self, kind: Literal["IMMEDIATE", "DEFERRED"]) -> Iterator[sqlite3.Connection]:
@@ -211,8 +231,9 @@ class SqliteStore:
 
     def create_session(self, *, subject: str, exercise: str = "", notes: str = "",
                        consent: Mapping[str, Any], provenance: Mapping[str, Any]) -> Session:
-        """A new CREATED session; ``subject`` is a pseudonym of 1..64 characters."""
-        row = (uuid.uuid4().hex, check_text("subject", subject, max_len=64, required=True),
+        """A new CREATED session; ``subject`` is a pseudonym (``check_subject``: 1-64 characters
+        of A-Z a-z 0-9 . _ -)."""
+        row = (uuid.uuid4().hex, check_subject(subject),
                check_text("exercise", exercise, max_len=100), check_text("notes", notes, max_len=10_000),
                dumps_object("consent", consent), dumps_object("provenance", provenance), self._clock())
         with self._tx("IMMEDIATE") as conn:
@@ -295,8 +316,8 @@ class SqliteStore:
             if row is None:
                 raise NotFoundError(f"no session {session_id!r}")
             conn.execute("DELETE FROM sessions WHERE id = ?", (session_id,))
-            credentials.insert_audit(conn, self._clock(), actor, "delete", session_id, row["subject"],
-                              {"n_frames": row["n_frames"]})
+            credentials.insert_audit(conn, self._clock(), actor, "delete", session_id,
+                                     self._ref(row["subject"]), {"n_frames": row["n_frames"]})
 
     # -- frames -----------------------------------------------------------------------------
 
@@ -437,20 +458,23 @@ class SqliteStore:
     def audit(self, *, actor: str, action: str, session_id: str | None = None,
               subject: str | None = None, detail: Mapping[str, Any] | None = None) -> AuditEntry:
         with self._tx("IMMEDIATE") as conn:
-            return credentials.insert_audit(conn, self._clock(), actor, action, session_id, subject, detail)
+            return credentials.insert_audit(conn, self._clock(), actor, action, session_id,
+                                            self._ref(subject), detail)
 
     def list_audit(self, *, actor: str | None = None, action: str | None = None,
                    session_id: str | None = None, subject: str | None = None,
                    limit: int = 100, offset: int = 0) -> Page[AuditEntry]:
         check_page(limit, offset)
         where, args = _where({"actor = ?": actor, "action = ?": action, "session_id = ?": session_id,
-                              "subject = ?": subject})
+                              "subject = ?": self._ref(subject)})
         with self._tx("DEFERRED") as conn:
             return credentials.list_audit(conn, where, args, limit, offset)
 
     def erase_subject(self, subject: str, *, actor: str) -> ErasureReport:
         """Delete all of ``subject``'s sessions (series, summaries, invites go with them) and log
-        ``erase_subject`` with the session ids, in one transaction; then checkpoint the WAL."""
+        ``erase_subject`` with the session ids and the pseudonym's keyed hash, in one transaction;
+        then checkpoint and truncate the WAL (``checkpoint``). Any stored pseudonym may be given,
+        also one from before ``check_subject``."""
         subject = check_text("subject", subject, max_len=64, required=True)
         with self._tx("IMMEDIATE") as conn:
             rows = conn.execute("SELECT id, n_frames FROM sessions WHERE subject = ? ORDER BY created_at",
@@ -458,17 +482,24 @@ class SqliteStore:
             ids = tuple(r["id"] for r in rows)
             n_frames = sum(int(r["n_frames"]) for r in rows)
             conn.execute("DELETE FROM sessions WHERE subject = ?", (subject,))
-            entry = credentials.insert_audit(conn, self._clock(), actor, "erase_subject", None, subject,
-                                      {"sessions": list(ids), "n_frames": n_frames})
-        self.checkpoint()
-        return ErasureReport(subject, ids, n_frames, entry.id)
+            entry = credentials.insert_audit(conn, self._clock(), actor, "erase_subject", None,
+                                             self._ref(subject),
+                                             {"sessions": list(ids), "n_frames": n_frames})
+        return ErasureReport(subject, ids, n_frames, entry.id, wal_checkpointed=self.checkpoint())
 
     def checkpoint(self) -> bool:
-        """Copy the WAL into the database and truncate it; False if readers kept it from
-        finishing (it completes at a later checkpoint)."""
-        with _translated(self.path):
-            busy = self._conn().execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()[0]
-        return bool(busy == 0)
+        """Copy the WAL into the database and truncate it, trying ``checkpoint_tries`` times
+        (each waits up to the busy timeout, then 0.05 s, 0.1 s, ... between tries). True when it
+        completed; False when readers kept it busy every time (``PRAGMA wal_checkpoint`` answered
+        busy, or not every frame of the log was copied): it completes at a later checkpoint."""
+        for attempt in range(self._checkpoint_tries):
+            if attempt:
+                time.sleep(0.05 * 2 ** (attempt - 1))
+            with _translated(self.path):
+                busy, log, copied = self._conn().execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+            if busy == 0 and log == copied:
+                return True
+        return False
 
 
 def _where(conditions: Mapping[str, Any]) -> tuple[str, tuple[Any, ...]]:

@@ -16,7 +16,11 @@ def test_a_fresh_data_directory_gets_one_admin_key_shown_once(tmp_path: Path,
     store = SqliteStore(tmp_path)
     try:
         _first_key(store, Settings(data_dir=tmp_path))
-        key = capsys.readouterr().out.strip().splitlines()[-1].strip()
+        path = tmp_path / "first-admin-key.txt"  # owner-only; stdout names the file, not the key
+        key = path.read_text(encoding="utf-8").strip()
+        assert (path.stat().st_mode & 0o777) == 0o600
+        out = capsys.readouterr().out
+        assert str(path) in out and key not in out
         record = store.verify_api_key(key)
         assert record is not None and record.role is Role.ADMIN
         _first_key(store, Settings(data_dir=tmp_path))

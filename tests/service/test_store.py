@@ -9,6 +9,7 @@ import os
 import sqlite3
 import stat
 import threading
+import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import closing
@@ -105,9 +106,10 @@ def test_create_and_get(store: SqliteStore, clock: Clock) -> None:
 
 
 @pytest.mark.parametrize(("kwargs", "match"), [
-    ({"subject": ""}, "subject: expected a non-empty string"),
-    ({"subject": "x" * 65}, "subject: expected at most 64 characters"),
-    ({"subject": 7}, "subject: expected a string, got int"),
+    ({"subject": ""}, "subject: expected 1-64 characters of A-Z a-z 0-9 . _ -, got ''"),
+    ({"subject": "x" * 65}, "subject: expected 1-64 characters of A-Z a-z 0-9 . _ -"),
+    ({"subject": 7}, "subject: expected 1-64 characters of A-Z a-z 0-9 . _ -, got int"),
+    ({"subject": "ward/3"}, "subject: expected 1-64 characters of A-Z a-z 0-9 . _ -, got 'ward/3'"),
     ({"exercise": "a\x00b"}, "exercise: control characters"),
     ({"consent": ["yes"]}, "consent: expected a JSON object"),
     ({"provenance": {"x": float("nan")}}, "provenance: expected JSON-serialisable data"),
@@ -410,8 +412,9 @@ def test_delete_session(store: SqliteStore) -> None:
         store.get_session(s.id)
     assert store.get_summary(s.id) is None
     entry = store.list_audit(action="delete").items[0]
-    assert (entry.actor, entry.session_id, entry.subject, entry.detail) == ("key:admin", s.id, "P001",
-                                                                            {"n_frames": 10})
+    assert (entry.actor, entry.session_id, entry.detail) == ("key:admin", s.id, {"n_frames": 10})
+    assert entry.subject != "P001" and len(entry.subject or "") == 32  # a keyed hash, not the pseudonym
+    assert store.list_audit(subject="P001").items == (entry,)
     with pytest.raises(NotFoundError):
         store.delete_session(s.id, actor="key:admin")
 
@@ -454,29 +457,64 @@ def test_erase_subject_removes_the_data_and_keeps_the_log(store: SqliteStore) ->
     assert store.erase_subject("P-NOBODY", actor="key:admin").session_ids == ()
 
 
+def test_a_busy_wal_checkpoint_after_erasure_is_retried_then_reported(tmp_path: Path) -> None:
+    with SqliteStore(tmp_path, kdf=FAST_KDF, busy_timeout_s=0.05, checkpoint_tries=3) as store:
+        new_session(store, "P-BUSY")
+        reader = sqlite3.connect(store.path, isolation_level=None)
+        reader.execute("BEGIN")
+        reader.execute("SELECT count(*) FROM sessions").fetchone()  # holds a snapshot of the WAL
+        t0 = time.monotonic()
+        report = store.erase_subject("P-BUSY", actor="key:admin")
+        assert report.wal_checkpointed is False and len(report.session_ids) == 1
+        assert time.monotonic() - t0 >= 0.15  # three tries with their waits, not one
+        reader.execute("COMMIT")
+        reader.close()
+        assert store.checkpoint() is True
+        assert os.path.getsize(f"{store.path}-wal") == 0
+
+
+def test_audit_rows_written_before_hashing_are_rewritten_once_by_migration_2(tmp_path: Path) -> None:
+    with SqliteStore(tmp_path, migrations=load_migrations()[:1]) as old:  # the schema before 0002
+        sid = new_session(old, "P-LEGACY").id
+    conn = sqlite3.connect(tmp_path / DB_FILENAME)  # what the software before 0002 wrote: the pseudonym
+    with conn:
+        conn.execute("INSERT INTO audit_log (at, actor, action, session_id, subject) "
+                     "VALUES (1, 'key:dr', 'read', ?, 'P-LEGACY')", (sid,))
+    conn.close()
+    with SqliteStore(tmp_path) as store:
+        assert store.applied == [2]
+        assert [e.action for e in store.list_audit(subject="P-LEGACY").items] == ["read"]
+        store.erase_subject("P-LEGACY", actor="key:admin")
+        assert b"P-LEGACY" not in db_bytes(store)
+        with pytest.raises(sqlite3.IntegrityError, match="append-only"), sqlite3.connect(store.path) as c:
+            c.execute("UPDATE audit_log SET actor = 'x'")
+
+
 # -- schema migrations, files, threads ---------------------------------------------------------
 
 def test_migrations_apply_once_and_reopen_is_a_no_op(tmp_path: Path) -> None:
     with SqliteStore(tmp_path) as s:
-        assert s.applied == [1] and s.schema_version == 1
+        assert s.applied == [1, 2] and s.schema_version == 2
         conn = sqlite3.connect(s.path)
-        assert conn.execute("SELECT version, name FROM schema_version").fetchall() == [(1, "initial")]
+        assert conn.execute("SELECT version, name FROM schema_version").fetchall() == [
+            (1, "initial"), (2, "audit_subject_hash")]
         assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
         conn.close()
         sid = new_session(s).id
     with SqliteStore(tmp_path) as s:
-        assert s.applied == [] and s.schema_version == 1 and s.get_session(sid).subject == "P001"
+        assert s.applied == [] and s.schema_version == 2 and s.get_session(sid).subject == "P001"
     assert stat.S_IMODE(os.stat(tmp_path / DB_FILENAME).st_mode) == 0o600
 
 
 def test_a_newer_or_foreign_database_is_refused(tmp_path: Path) -> None:
     SqliteStore(tmp_path / "a").close()
+    n = len(load_migrations())
     conn = sqlite3.connect(tmp_path / "a" / DB_FILENAME)
     with conn:
-        conn.execute("INSERT INTO schema_version VALUES (2, 'future', 0)")
+        conn.execute("INSERT INTO schema_version VALUES (?, 'future', 0)", (n + 1,))
     conn.close()
-    with pytest.raises(SchemaVersionError, match="schema version 2 is newer than this software knows "
-                                                 r"\(up to 1\); upgrade jointangles"):
+    with pytest.raises(SchemaVersionError, match=f"schema version {n + 1} is newer than this software knows "
+                                                 rf"\(up to {n}\); upgrade jointangles"):
         SqliteStore(tmp_path / "a")
     (tmp_path / "b").mkdir()
     conn = sqlite3.connect(tmp_path / "b" / DB_FILENAME)
@@ -488,22 +526,24 @@ def test_a_newer_or_foreign_database_is_refused(tmp_path: Path) -> None:
 
 def test_a_later_migration_applies_in_order_and_a_failing_one_rolls_back(tmp_path: Path) -> None:
     base = load_migrations()
+    n = len(base)
     SqliteStore(tmp_path).close()
-    bad = Migration(2, "bad", ("CREATE TABLE extra (x INTEGER)", "INSERT INTO nowhere VALUES (1)"))
+    bad = Migration(n + 1, "bad", ("CREATE TABLE extra (x INTEGER)", "INSERT INTO nowhere VALUES (1)"))
     with pytest.raises(sqlite3.OperationalError, match="no such table: nowhere"):
         SqliteStore(tmp_path, migrations=[*base, bad])
     conn = sqlite3.connect(tmp_path / DB_FILENAME)
-    assert conn.execute("SELECT max(version) FROM schema_version").fetchone()[0] == 1
+    assert conn.execute("SELECT max(version) FROM schema_version").fetchone()[0] == n
     assert conn.execute("SELECT count(*) FROM sqlite_master WHERE name = 'extra'").fetchone()[0] == 0
     conn.close()
-    good = [*base, Migration(2, "extra", ("CREATE TABLE extra (x INTEGER)",)),
-            Migration(3, "more", ("ALTER TABLE extra ADD COLUMN y TEXT",))]
+    good = [*base, Migration(n + 1, "extra", ("CREATE TABLE extra (x INTEGER)",)),
+            Migration(n + 2, "more", ("ALTER TABLE extra ADD COLUMN y TEXT",))]
     with SqliteStore(tmp_path, migrations=good) as s:
-        assert s.applied == [2, 3] and s.schema_version == 3
+        assert s.applied == [n + 1, n + 2] and s.schema_version == n + 2
     with SqliteStore(tmp_path, migrations=good) as s:
         assert s.applied == []
     conn = sqlite3.connect(":memory:", isolation_level=None)
-    assert migrate(conn, good) == [1, 2, 3]
+    conn.create_function("subject_ref", 1, lambda s: s)  # what 0002 calls; the store registers a keyed hash
+    assert migrate(conn, good) == list(range(1, n + 3))
     conn.close()
 
 
@@ -519,7 +559,7 @@ def test_migration_files_are_checked(tmp_path: Path) -> None:
                             "  SELECT 1;\nEND;\n-- trailing\n")[1].endswith("END;")
     with pytest.raises(ValueError, match="incomplete SQL statement"):
         split_statements("CREATE TABLE a (x)")
-    assert [m.version for m in load_migrations()] == [1]
+    assert [m.version for m in load_migrations()] == [1, 2]
 
 
 def test_threads_share_the_store(store: SqliteStore) -> None:

@@ -205,30 +205,6 @@ def delete(session_id: str, rt: RuntimeDep, access: Annotated[Access, requires("
     return Response(status_code=204)
 
 
-@router.post("/api/subjects/{subject}/erase", tags=["subjects"])
-def erase(subject: str, rt: RuntimeDep, access: Annotated[Access, requires("delete")]) -> dict[str, Any]:
-    """Delete every session of a subject with its series and summaries; the audit log stays."""
-    if any(_get(rt.store, a.session_id).subject == subject for a in rt.recordings.values()):
-        raise HTTPException(409, "stop the subject's recording sessions first")
-    report = rt.store.erase_subject(subject, actor=access.actor)
-    return {"subject": subject, "sessions": list(report.session_ids), "frames": report.n_frames}
-
-
-@router.get("/api/subjects/{subject}/progress", tags=["subjects"])
-def progress(subject: str, rt: RuntimeDep,
-             access: Annotated[Access, requires("read_sessions")]) -> list[dict[str, Any]]:
-    """Each session's key figures over time (ROM per clinical channel, repetitions, cadence)."""
-    store = rt.store
-    page = store.list_sessions(subject=subject, limit=1000)
-    store.audit(actor=access.actor, action="read_progress", subject=subject)
-    out = []
-    for s in sorted(page.items, key=lambda s: s.created_at):
-        summ = store.get_summary(s.id)
-        out.append({"session": s.id, "created_at": s.created_at, "exercise": s.exercise,
-                    "state": s.state.value, **_key_figures(None if summ is None else summ.data)})
-    return out
-
-
 @router.get("/api/audit", tags=["admin"])
 def audit_log(rt: RuntimeDep, _: Annotated[Access, requires("admin")], session_id: str | None = None,
               subject: str | None = None, limit: Annotated[int, Query(ge=1, le=1000)] = 100,
