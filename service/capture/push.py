@@ -5,15 +5,17 @@ started (a ``multiprocessing`` spawn ``Process`` argument; like any multiprocess
 cannot be sent later through another queue). The service calls ``push(jpeg, t)``; the worker
 wraps the channel in a ``PushSource``, a ``FrameSource`` like a camera.
 
-- ``push`` checks cheaply (type, size limit, JPEG start ``FFD8FF`` and end ``FFD9`` markers,
-  finite ``t``) and raises ``ValueError`` with the reason; it does not wait for the worker: when
+- ``push`` checks cheaply (type, size limit, JPEG start ``FFD8FF`` and end ``FFD9`` markers, the
+  frame header's (SOFn) width x height at most ``max_pixels``, finite ``t``) and raises
+  ``ValueError`` with the reason; it does not wait for the worker: when
   the queue is full (``maxsize``, 2 by default) the oldest queued frame is discarded (at most a
   50 ms wait, for a frame still being flushed into the pipe) and counted in ``dropped``, so a
   worker that falls behind gets the newest frames.
 - ``t`` is the frame's capture time in seconds on ``time.monotonic()``'s clock. On Linux that
   clock (CLOCK_MONOTONIC) is system-wide, so a time read in the service process is comparable
   with the worker's; the service converts a browser timestamp to it (or uses the arrival time).
-- ``PushSource`` decodes with ``cv2.imdecode`` into BGR uint8; a payload that does not decode,
+- ``PushSource`` checks the header again (a JPEG bomb, a few KB declaring 8192 x 8192, would cost
+  200 MB decoded) and decodes with ``cv2.imdecode`` into BGR uint8; a payload that does not decode,
   or whose ``t`` is not after the previous frame's, is rejected (``health().rejected``,
   ``last_error``) and the stream goes on. Its state is OPENING until the first frame, then LIVE;
   a stalled sender shows as a growing ``since_last_frame`` (there is no reconnecting to do).
@@ -36,18 +38,59 @@ import numpy as np
 from service.capture.sources import SourceHealth, SourceState, as_bgr
 from service.frames import ImageFrame
 
-__all__ = ["DEFAULT_MAX_BYTES", "PushChannel", "PushSource", "check_jpeg"]
+__all__ = ["DEFAULT_MAX_BYTES", "MAX_PIXELS", "PushChannel", "PushSource", "check_jpeg", "jpeg_size"]
 
 #: Largest JPEG ``push`` accepts by default (a 1080p webcam frame is well under 1 MiB).
 DEFAULT_MAX_BYTES = 4 * 1024 * 1024
+#: Most pixels a JPEG may declare (width x height, read from its header before decoding):
+#: 1920 x 1080 in either orientation. Decoded, that is 6 MiB of BGR.
+MAX_PIXELS = 1920 * 1080
 _SOI = b"\xff\xd8\xff"  # start of image + the first marker's FF
 _EOI = b"\xff\xd9"
 _EOI_WINDOW = 64  # bytes at the end searched for EOI (some encoders pad after it)
 _DISCARD_WAIT = 0.05  # seconds push may wait to take the oldest frame out of a full queue
 
 
-def check_jpeg(data: object, max_bytes: int = DEFAULT_MAX_BYTES) -> str:
-    """Why ``data`` cannot be a JPEG frame ("" when it passes the cheap checks)."""
+# SOFn markers (frame headers: C4 is DHT, C8 JPG, CC DAC); standalone markers carry no length
+_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_STANDALONE = frozenset((0x01, *range(0xD0, 0xD8)))
+
+
+def jpeg_size(data: bytes | bytearray | memoryview) -> tuple[int, int] | str:
+    """``(width, height)`` from a JPEG's frame header (SOFn), walking the marker segments from
+    its start without decoding anything; else a reason (no header before the image data)."""
+    view = memoryview(data)
+    n, i = len(view), 2
+    while i + 4 <= n:
+        if view[i] != 0xFF:
+            return f"not a JPEG: byte {i} is {view[i]:02x}, expected a marker (ff)"
+        marker = view[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in _STANDALONE:
+            i += 2
+            continue
+        length = (view[i + 2] << 8) | view[i + 3]
+        if marker in _SOF:
+            if length < 8 or i + 9 > n:
+                return "truncated JPEG frame header (SOF)"
+            height = (view[i + 5] << 8) | view[i + 6]
+            width = (view[i + 7] << 8) | view[i + 8]
+            if not width or not height:
+                return f"JPEG declares {width}x{height} (a height set later, by DNL, is not supported)"
+            return width, height
+        if marker in (0xDA, 0xD9):  # start of scan / end of image before any frame header
+            break
+        if length < 2:
+            return f"corrupt JPEG: segment {marker:02x} of length {length} at byte {i}"
+        i += 2 + length
+    return "not a JPEG: no frame header (SOFn) before the image data"
+
+
+def check_jpeg(data: object, max_bytes: int = DEFAULT_MAX_BYTES, max_pixels: int = MAX_PIXELS) -> str:
+    """Why ``data`` cannot be a JPEG frame ("" when it passes the cheap checks: size, markers and
+    the header's width x height, at most ``max_pixels``, read without decoding)."""
     if not isinstance(data, bytes | bytearray | memoryview):
         return f"expected bytes, got {type(data).__name__}"
     n = len(data)
@@ -60,6 +103,12 @@ def check_jpeg(data: object, max_bytes: int = DEFAULT_MAX_BYTES) -> str:
         return f"not a JPEG: starts with {bytes(view[:3]).hex()}, expected ffd8ff"
     if _EOI not in bytes(view[-_EOI_WINDOW:]):
         return "truncated JPEG: no end marker ffd9 at its end"
+    size = jpeg_size(view)
+    if isinstance(size, str):
+        return size
+    if size[0] * size[1] > max_pixels:
+        return (f"{size[0]}x{size[1]} = {size[0] * size[1]} pixels exceeds the {max_pixels}-pixel limit "
+                f"(1920x1080 is {1920 * 1080}); send the camera at a lower resolution")
     return ""
 
 
@@ -71,19 +120,20 @@ class PushChannel:
     ``close()`` it in the service process at shutdown (queued frames may then be lost).
     """
 
-    def __init__(self, *, maxsize: int = 2, max_bytes: int = DEFAULT_MAX_BYTES,
+    def __init__(self, *, maxsize: int = 2, max_bytes: int = DEFAULT_MAX_BYTES, max_pixels: int = MAX_PIXELS,
                  context: BaseContext | None = None) -> None:
-        if maxsize < 1 or max_bytes < 8:
-            raise ValueError(f"PushChannel: expected maxsize >= 1 and max_bytes >= 8, got "
-                             f"{maxsize}, {max_bytes}")
+        if maxsize < 1 or max_bytes < 8 or max_pixels < 1:
+            raise ValueError(f"PushChannel: expected maxsize >= 1, max_bytes >= 8 and max_pixels >= 1, got "
+                             f"{maxsize}, {max_bytes}, {max_pixels}")
         ctx: Any = context or multiprocessing.get_context("spawn")
         self.max_bytes = max_bytes
+        self.max_pixels = max_pixels
         self._queue: Any = ctx.Queue(maxsize)
         self._counts: Any = ctx.Array("q", 3)  # pushed, dropped, refused (shared by both processes)
 
     def push(self, jpeg: bytes, t: float) -> None:
         """Queue one JPEG captured at ``t`` (monotonic seconds); ValueError says why it is refused."""
-        reason = check_jpeg(jpeg, self.max_bytes)
+        reason = check_jpeg(jpeg, self.max_bytes, self.max_pixels)
         if not reason and not (isinstance(t, int | float) and math.isfinite(t)):
             reason = f"t must be finite seconds, got {t!r}"
         if reason:
@@ -208,10 +258,13 @@ class PushSource:
         self.close()
 
     def _decode(self, jpeg: bytes, t: float) -> ImageFrame | None:
-        raw = cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
+        refused = check_jpeg(jpeg, self._channel.max_bytes, self._channel.max_pixels)  # never decode a bomb
+        raw = None if refused else cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
         image = as_bgr(None if raw is None else np.asarray(raw))
         with self._lock:
-            if image is None:
+            if refused:
+                reason = refused
+            elif image is None:
                 reason = f"{len(jpeg)} bytes do not decode as a JPEG image"
             elif self._last_t is not None and not t > self._last_t:
                 reason = f"t={t:.6f} is not after the previous frame's t={self._last_t:.6f}"

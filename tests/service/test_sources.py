@@ -534,7 +534,8 @@ def test_push_from_another_process() -> None:
         assert results.get(timeout=15.0) == ("state", "opening")
         channel.push(jpeg(5), t=100.0)
         assert results.get(timeout=5.0) == ("frame", 0, 100.0, 5, (48, 64, 3))
-        undecodable = b"\xff\xd8\xff\xe0" + bytes(range(256)) * 2 + b"\xff\xd9"  # passes the cheap checks
+        sof = b"\xff\xc0\x00\x11\x08\x00\x10\x00\x10\x03\x01\x22\x00\x02\x11\x01\x03\x11\x01"  # 16x16
+        undecodable = b"\xff\xd8" + sof + bytes(range(256)) * 2 + b"\xff\xd9"  # passes the cheap checks
         channel.push(undecodable, t=100.1)
         with pytest.raises(ValueError, match="not a JPEG"):
             channel.push(b"<html>not an image</html>", t=100.2)

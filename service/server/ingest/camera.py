@@ -7,7 +7,13 @@ docs/protocol.md "Browser camera" is the reference for clients. Per connection:
 - Admission: at most ``settings.max_camera_streams`` connections hold a camera slot at once; each
   slot is one worker process (about a core and 300 MB resident). The next is accepted, told
   why in an ``error`` and closed with 1013, so that a browser can show the reason (a refused
-  handshake reaches a page as a bare 1006). A slot is held until the connection's worker is gone.
+  handshake reaches a page as a bare 1006). A slot is held until the connection's worker is gone;
+  a connection that has sent no accepted frame for ``CAMERA_IDLE_S`` (10 s; counted from
+  ``ready``) is closed with 1013 and the reason, and its slot given back.
+- A JPEG is checked from its header before it is queued (``check_jpeg``: size, markers, and the
+  declared width x height at most ``MAX_PIXELS``, 1920 x 1080 either way): a decompression bomb
+  (a few KB declaring 8192 x 8192) gets an ``error`` with its ``seq`` and is never decoded; the
+  worker checks again before it decodes.
 - The web process never builds an estimator: after the hello the connection starts its own
   ``PushWorker`` (service/capture/supervisor.py: a ``"push"`` worker with its own ring, named
   ``<instance>-cam<n>``), ~2.5 s while MediaPipe loads, then answers ``ready``.
@@ -61,7 +67,7 @@ from service.server.ingest.link import (
 )
 from service.server.live import LiveStream
 
-__all__ = ["CAMERA_ESTIMATOR", "MAX_RESTARTS", "CameraDecoder", "router", "serve_camera"]
+__all__ = ["CAMERA_ESTIMATOR", "CAMERA_IDLE_S", "MAX_RESTARTS", "CameraDecoder", "router", "serve_camera"]
 
 log = logging.getLogger("jointangles.camera")
 
@@ -71,6 +77,8 @@ CAMERA_ESTIMATOR = "mediapipe"
 MAX_RESTARTS = 3
 RESTART_TIMEOUT_S = 30.0  # a restarted worker that is not running by then ends the connection
 START_TIMEOUT_S = 60.0
+#: An admitted camera with no accepted frame for this long is closed (1013) and its slot released.
+CAMERA_IDLE_S = 10.0
 POLL_S = 0.002  # how often the ring is read while a frame is in flight
 
 router = APIRouter()
@@ -184,8 +192,17 @@ async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, estimator
              worker.ring_name)
 
     async def receive_loop() -> Outcome:
+        last_frame = time.monotonic()
         while True:
-            message = await receive_message(websocket, cfg.max_camera_bytes)
+            left = last_frame + CAMERA_IDLE_S - time.monotonic()
+            try:
+                message = await asyncio.wait_for(receive_message(websocket, cfg.max_camera_bytes),
+                                                 max(0.0, left))
+            except TimeoutError:
+                log.info("camera %s: no frame for %g s, closing to release its slot", stream_id,
+                         CAMERA_IDLE_S)
+                return (CLOSE_TRY_AGAIN, f"no frame for {CAMERA_IDLE_S:g} s: the camera slot is released; "
+                                         "reconnect to send frames again")
             if message is None or isinstance(message, tuple):
                 return message
             seq = link.received
@@ -196,6 +213,7 @@ async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, estimator
                 reject(link, sub, seq, str(exc))
                 continue
             link.accepted += 1
+            last_frame = time.monotonic()
             if pending:
                 link.dropped += 1
                 pending.clear()
