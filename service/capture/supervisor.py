@@ -20,7 +20,7 @@ needs it, kept across restarts, removed on ``close``.
 
 ``PushWorker`` is a supervisor of one ``"push"`` worker for a browser camera: the service hands it
 one JPEG at a time and polls for its result (see the class). This module is the web server's
-only way into the capture side, so it also re-exports ``WorkerConfig`` and ``check_jpeg``.
+only way into the capture side, so it also re-exports ``WorkerConfig``, ``check_jpeg`` and ``MAX_PIXELS``.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from types import TracebackType
 from typing import Any, Self
 
 from service.capture.estimators import DEFAULT_ESTIMATOR
-from service.capture.push import DEFAULT_MAX_BYTES, PushChannel, check_jpeg
+from service.capture.push import DEFAULT_MAX_BYTES, MAX_PIXELS, PushChannel, check_jpeg
 from service.capture.sources import Backoff
 from service.capture.worker import EXIT_FATAL, WorkerConfig, WorkerReport, run_worker
 from service.frames import RotationFrame, StreamInfo
@@ -46,6 +46,7 @@ from service.shm.segments import sweep_stale
 
 __all__ = [
     "DEFAULT_MAX_BYTES",
+    "MAX_PIXELS",
     "PushResult",
     "PushWorker",
     "PushWorkerError",
@@ -108,8 +109,10 @@ class WorkerSupervisor:
 
     def __init__(self, config: WorkerConfig | None = None, *, instance: str = "default", slots: int = 64,
                  max_segments: int = 128, max_keypoints: int = 128,
-                 backoff: Backoff = RESTART_BACKOFF, stall_after_s: float = STALL_AFTER_S) -> None:
+                 backoff: Backoff = RESTART_BACKOFF, stall_after_s: float = STALL_AFTER_S,
+                 push_max_pixels: int = MAX_PIXELS) -> None:
         self._config = config or WorkerConfig()
+        self._push_max_pixels = push_max_pixels  # a "push" source's JPEG limit (width x height)
         self._stall_after = stall_after_s
         self._ring = RotationRing.create(instance, slots=slots, max_segments=max_segments,
                                          max_keypoints=max_keypoints)
@@ -265,7 +268,7 @@ class WorkerSupervisor:
         if self._config.source == "push":
             if self._push is not None:
                 self._push.close()
-            self._push = PushChannel(context=_CTX)
+            self._push = PushChannel(context=_CTX, max_pixels=self._push_max_pixels)
         if self._config.preview and self._preview is None:
             self._preview = PreviewSlot.create(self._instance)
         self._stop_event = _CTX.Event()
@@ -393,10 +396,10 @@ class PushWorker:
     """
 
     def __init__(self, instance: str, *, estimator: str = DEFAULT_ESTIMATOR, report_every: float = 0.1,
-                 backoff: Backoff = PUSH_RESTART_BACKOFF) -> None:
+                 backoff: Backoff = PUSH_RESTART_BACKOFF, max_pixels: int = MAX_PIXELS) -> None:
         config = WorkerConfig(source="push", estimator=estimator, report_every=report_every)
         self._sup = WorkerSupervisor(config, instance=instance, slots=16, max_segments=64,
-                                     max_keypoints=64, backoff=backoff)
+                                     max_keypoints=64, backoff=backoff, push_max_pixels=max_pixels)
         self._reader: RingReader | None = None
         self._inflight: tuple[float, int | None] | None = None  # (t, pid of the worker it went to)
         self._rejected: dict[int, int] = {}  # worker pid -> frames its source refused, as last seen

@@ -40,6 +40,7 @@ class Settings:
     no_auth: bool = False
     allowed_origins: tuple[str, ...] = ()
     max_camera_streams: int = 1
+    max_camera_pixels: int = 1920 * 1080  # a browser camera's JPEG, width x height, either way
     instance: str = "default"  # names the shared-memory ring
     preview: bool = False  # the server camera's image and 2D keypoints to the pages (opt-in)
     log_level: str = "info"
@@ -53,6 +54,8 @@ class Settings:
                                 "keys only binds loopback (127.0.0.1 or ::1)")
         if self.max_camera_streams < 0:
             raise SettingsError(f"max_camera_streams: expected >= 0, got {self.max_camera_streams}")
+        if self.max_camera_pixels < 1:
+            raise SettingsError(f"max_camera_pixels: expected >= 1, got {self.max_camera_pixels}")
         if self.source == "push":  # pushed frames come from /ws/camera, each connection its own worker
             raise SettingsError("source: 'push' is not a source of the service's own stream; a browser "
                                 "camera connects to /ws/camera and gets a worker of its own "
@@ -90,7 +93,7 @@ def _is_loopback(host: str) -> bool:
 _FIELDS: dict[str, type] = {
     "host": str, "port": int, "source": str, "estimator": str, "table": str, "filter": str,
     "cutoff_hz": float, "data_dir": Path, "no_auth": bool, "allowed_origins": tuple,
-    "max_camera_streams": int, "instance": str, "log_level": str, "preview": bool,
+    "max_camera_streams": int, "max_camera_pixels": int, "instance": str, "log_level": str, "preview": bool,
 }
 
 
@@ -109,6 +112,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="development only: no API keys; refused unless bound to loopback")
     p.add_argument("--allowed-origins", help="comma-separated extra Origins allowed on WebSockets")
     p.add_argument("--max-camera-streams", type=int, help="browser-camera streams admitted at once")
+    p.add_argument("--max-camera-pixels", type=int, help="largest browser-camera JPEG, width x height, "
+                                                          "read from its header (default 2073600: 1920x1080)")
     p.add_argument("--instance", help="names the shared-memory ring (one per service on a host)")
     p.add_argument("--log-level", help="uvicorn log level (default info)")
     p.add_argument("--preview", action="store_true", default=None,

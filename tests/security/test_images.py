@@ -73,6 +73,21 @@ def test_the_header_gives_the_size_of_baseline_and_progressive_jpegs() -> None:
     assert "1921x1080" in reason and str(MAX_PIXELS) in reason
 
 
+def test_the_pixel_limit_is_a_setting_the_camera_endpoint_applies() -> None:
+    from service.server.ingest.camera import CameraDecoder
+    from service.server.ingest.decoders import FrameError
+    from service.server.settings import Settings, SettingsError, settings_from
+
+    assert Settings().max_camera_pixels == 1920 * 1080
+    vga = settings_from(env={"JOINTANGLES_MAX_CAMERA_PIXELS": str(640 * 480)}).max_camera_pixels
+    decoder = CameraDecoder(1 << 20, vga)
+    assert decoder.decode(camera_frame(1.0, flat_jpeg(480, 640)))[1] == 1.0
+    with pytest.raises(FrameError, match=f"1280x720 = 921600 pixels exceeds the {vga}-pixel limit"):
+        decoder.decode(camera_frame(2.0, flat_jpeg(1280, 720)))
+    with pytest.raises(SettingsError, match="max_camera_pixels"):
+        Settings(max_camera_pixels=0)
+
+
 def test_a_jpeg_declaring_too_many_pixels_is_refused_and_the_stream_goes_on(server: Server) -> None:
     bomb = flat_jpeg(4096, 4096)
     assert len(bomb) < 1 << 20, "small enough to be a camera message"

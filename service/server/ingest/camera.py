@@ -11,9 +11,9 @@ docs/protocol.md "Browser camera" is the reference for clients. Per connection:
   a connection that has sent no accepted frame for ``CAMERA_IDLE_S`` (10 s; counted from
   ``ready``) is closed with 1013 and the reason, and its slot given back.
 - A JPEG is checked from its header before it is queued (``check_jpeg``: size, markers, and the
-  declared width x height at most ``MAX_PIXELS``, 1920 x 1080 either way): a decompression bomb
-  (a few KB declaring 8192 x 8192) gets an ``error`` with its ``seq`` and is never decoded; the
-  worker checks again before it decodes.
+  declared width x height at most ``settings.max_camera_pixels``, 1920 x 1080 either way): a
+  decompression bomb (a few KB declaring 8192 x 8192) gets an ``error`` with its ``seq`` and is
+  never decoded; the worker checks again, with the same limit, before it decodes.
 - The web process never builds an estimator: after the hello the connection starts its own
   ``PushWorker`` (service/capture/supervisor.py: a ``"push"`` worker with its own ring, named
   ``<instance>-cam<n>``), ~2.5 s while MediaPipe loads, then answers ``ready``.
@@ -39,6 +39,7 @@ import time
 from fastapi import APIRouter, WebSocket
 
 from service.capture.supervisor import (
+    MAX_PIXELS,
     PushWorker,
     PushWorkerError,
     check_jpeg,
@@ -90,28 +91,29 @@ _swept: set[str] = set()  # instances whose crashed predecessors' rings this pro
 class CameraDecoder:
     """Cheap checks of one camera message ``{"t": seconds, "jpeg": bin}`` (decoding comes later)."""
 
-    def __init__(self, max_bytes: int) -> None:
+    def __init__(self, max_bytes: int, max_pixels: int = MAX_PIXELS) -> None:
         self.max_bytes = max_bytes
+        self.max_pixels = max_pixels
         self.last_t = float("-inf")
 
     def decode(self, message: bytes | str) -> tuple[bytes, float]:
         doc = unpack_map(message, ("t", "jpeg"))
         t = read_time(doc["t"], self.last_t)
-        reason = check_jpeg(doc["jpeg"], self.max_bytes)
+        reason = check_jpeg(doc["jpeg"], self.max_bytes, self.max_pixels)
         if reason:
             raise FrameError(f"jpeg: {reason}")
         self.last_t = t
         return bytes(doc["jpeg"]), t
 
 
-def _new_worker(base: str, estimator: str) -> tuple[PushWorker, StreamInfo]:
+def _new_worker(base: str, estimator: str, max_pixels: int) -> tuple[PushWorker, StreamInfo]:
     """A started worker and its stream info (blocking: run it in a thread)."""
     if base not in _swept:
         _swept.add(base)
         removed = sweep_push_rings(base)
         if removed:
             log.warning("camera: removed rings left by a crashed service: %s", ", ".join(removed))
-    worker = PushWorker(push_instance(base, next(_workers)), estimator=estimator)
+    worker = PushWorker(push_instance(base, next(_workers)), estimator=estimator, max_pixels=max_pixels)
     try:
         return worker, worker.start(START_TIMEOUT_S)
     except BaseException:
@@ -170,7 +172,8 @@ async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, estimator
         await refuse(websocket, exc.code, str(exc))
         return
     try:
-        worker, info = await asyncio.to_thread(_new_worker, rt.settings.instance, estimator)
+        worker, info = await asyncio.to_thread(_new_worker, rt.settings.instance, estimator,
+                                               rt.settings.max_camera_pixels)
     except (PushWorkerError, OSError, ValueError) as exc:
         log.error("camera: the worker could not start: %s", exc)
         await refuse(websocket, CLOSE_SERVER_ERROR, f"the camera estimator could not start: {exc}")
@@ -183,7 +186,7 @@ async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, estimator
         return
     stream = LiveStream(stream_id, None, extractor=stream_extractor(rt, table.id))
     link = link_for("camera", stream_id, access)
-    decoder = CameraDecoder(cfg.max_camera_bytes)
+    decoder = CameraDecoder(cfg.max_camera_bytes, rt.settings.max_camera_pixels)
     sub = stream.broadcaster.subscribe("msgpack")
     pending: list[tuple[int, bytes, float]] = []  # at most one: the newest frame not yet pushed
     wake = asyncio.Event()
