@@ -86,6 +86,7 @@ async def _start(rt: Runtime) -> None:
                         extractor=StreamExtractor(filter=rt.settings.filter_spec(), table=rt.settings.table))
     rt.streams[LIVE_STREAM] = stream
     rt.tasks.append(asyncio.create_task(stream.pump(), name="pump live"))
+    rt.tasks.append(asyncio.create_task(rt.grants.watch(rt), name="grants"))  # sockets follow grants
     # Everything loaded so far (FastAPI, numpy, scipy, tables: ~120k objects) lives as long as the
     # process. Freezing it keeps full garbage collections short: unfrozen, they paused the loop
     # for up to 108 ms with 200 clients and every client lost the frames of that pause.

@@ -17,6 +17,7 @@ from fastapi import Depends
 from starlette.requests import HTTPConnection
 
 from service.capture.supervisor import WorkerConfig
+from service.server.grants import Grants
 from service.server.keycache import KeyGate
 from service.server.live import LiveStream
 from service.server.settings import Settings
@@ -59,6 +60,7 @@ class Runtime:
     supervisor: WorkerSupervisor | None = None
     streams: dict[str, LiveStream] = field(default_factory=dict)
     tasks: list[asyncio.Task[Any]] = field(default_factory=list)
+    grants: Grants = field(default_factory=Grants)  # open sockets' grants (service.server.grants)
     key_gate: KeyGate[Role] = field(init=False)  # keys.verify_key behind a cache and a failure budget
 
     def __post_init__(self) -> None:

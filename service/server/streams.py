@@ -2,20 +2,24 @@
 ``/ws/streams/{id}`` and ``/ws/sessions/{id}`` (docs/protocol.md is the wire reference).
 
 A viewer is one ``Subscriber`` of its stream's broadcaster: it is greeted with the stream's
-hello, then sent each frame (latest wins); it is closed with 1013 when too slow, and with 1001
-and the reason when the stream ends.
+hello, then sent each frame (latest wins); it is closed with 1013 when too slow, with 1001
+and the reason when the stream ends, and after an ``end`` message when its grant ends
+(``service.server.grants``: 1000 when its session stopped, 1008 when its key or invite was
+revoked or expired).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 from typing import Annotated, Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from service.server.access import Access, requires, websocket_access
 from service.server.broadcast import CLOSE_TRY_AGAIN, Broadcaster, websocket_send
+from service.server.live import LiveStream
 from service.server.protocol import Format
 from service.server.runtime import LIVE_STREAM, Runtime, RuntimeDep
 from service.server.sessions.rules import may_watch_session
@@ -54,14 +58,19 @@ async def ws_session(websocket: WebSocket, rt: RuntimeDep, session_id: str, form
 
 async def _serve_stream(rt: Runtime, websocket: WebSocket, stream_id: str | None, fmt: Format,
                         ticket: str | None, *, session_id: str | None = None) -> None:
-    """Serve a live stream's frames; for ``session_id`` the stream that session is recording."""
+    """Serve a live stream's frames; for ``session_id`` the stream that session is recording.
+
+    The socket follows its grant (``service.server.grants``): it is closed with an ``end`` message
+    when its session stops or its key, ticket's key or invite is revoked or expires."""
 
     def may_watch(access: Access, sid: str) -> bool:  # the device that created the session
         return may_watch_session(rt.store, access, sid)
 
-    if await websocket_access(rt, websocket, ticket, "read_streams", session_id=session_id,
-                              may_watch=may_watch) is None:
+    access = await websocket_access(rt, websocket, ticket, "read_streams", session_id=session_id,
+                                    may_watch=may_watch)
+    if access is None:
         return
+    active = None
     if session_id is not None:
         active = rt.recordings.get(session_id)
         stream = None if active is None else active.stream
@@ -72,24 +81,64 @@ async def _serve_stream(rt: Runtime, websocket: WebSocket, stream_id: str | None
     if stream is None:
         await websocket.close(code=1008, reason=missing)
         return
-    await websocket.accept()
+    expires_at = await _invite_expiry(rt, websocket, access)
+    ended: asyncio.Future[tuple[int, str]] = asyncio.get_running_loop().create_future()
+
+    def end(code: int, reason: str) -> None:
+        if not ended.done():
+            ended.set_result((code, reason))
+
+    grant = rt.grants.open(access.actor, end, session_id=session_id, recording=active, expires_at=expires_at)
+    try:
+        await websocket.accept()
+        await _run_viewer(websocket, stream, fmt, ended, session_id)
+    finally:
+        rt.grants.close(grant)
+
+
+async def _run_viewer(websocket: WebSocket, stream: LiveStream, fmt: Format,
+                      ended: asyncio.Future[tuple[int, str]], session_id: str | None) -> None:
+    """One viewer: hello, then frames, until it leaves, is too slow, the stream or its grant ends."""
     sub = stream.broadcaster.subscribe(fmt)
     if stream.hello is not None:
         sub.greet(stream.hello)
     sender = asyncio.create_task(stream.broadcaster.send_loop(sub, websocket_send(websocket)))
     receiver = asyncio.create_task(_drain_client(websocket))
     try:
-        done, _ = await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
-        if sender in done and (sub.closed_reason or sub.ended):
-            code, why = (CLOSE_TRY_AGAIN, sub.closed_reason) if sub.closed_reason else (1001, sub.ended)
+        waiting: set[asyncio.Future[Any]] = {sender, receiver, ended}
+        done, _ = await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
+        close: tuple[int, str] | None = None
+        if ended in done:
+            stream.broadcaster.unsubscribe(sub)
+            await Broadcaster.cancel(sender)
+            code, why = ended.result()
+            doc = {"type": "end", "stream": stream.id, "reason": why}
+            if session_id is not None:
+                doc["session"] = session_id
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(websocket.send_text(json.dumps(doc)), timeout=1.0)
+            close = (code, why)
+        elif sender in done and (sub.closed_reason or sub.ended):
+            close = (CLOSE_TRY_AGAIN, sub.closed_reason) if sub.closed_reason else (1001, sub.ended)
+        if close is not None:
             stream.broadcaster.unsubscribe(sub)
             # a client that stopped reading cannot take the close frame either: do not wait on it
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(websocket.close(code=code, reason=why[:120]), timeout=1.0)
+                await asyncio.wait_for(websocket.close(code=close[0], reason=close[1][:120]), timeout=1.0)
     finally:
         stream.broadcaster.unsubscribe(sub)
         await Broadcaster.cancel(sender)
         await Broadcaster.cancel(receiver)
+
+
+async def _invite_expiry(rt: Runtime, websocket: WebSocket, access: Access) -> float | None:
+    """An invite's expiry (Unix seconds) for its grant; None for keys and tickets. The invite was
+    verified at the handshake: this reads its record once more (in a thread)."""
+    token = websocket.query_params.get("invite")
+    if not token or not access.actor.startswith("invite:"):
+        return None
+    found = await asyncio.to_thread(rt.store.verify_invite, token)
+    return 0.0 if found is None else found.expires_at  # gone meanwhile: ends at the next re-check
 
 
 async def _drain_client(websocket: WebSocket) -> None:

@@ -23,7 +23,7 @@ from fastapi import HTTPException
 from core.analysis.summary import summarise
 from core.tables import Table, load_table
 from service.server.live import LiveFrame, LiveStream
-from service.store import Session, SessionRecorder, SessionState, Store, provenance_for
+from service.store import RecorderError, Session, SessionRecorder, SessionState, Store, provenance_for
 
 if TYPE_CHECKING:
     from service.server.runtime import Runtime
@@ -145,11 +145,17 @@ def invite_stream_started(rt: Runtime, store: Store, session_id: str | None, str
 
 
 def invite_stream_ended(rt: Runtime, store: Store, session_id: str | None) -> None:
-    """The invite's connection closed: end its session and summarise it."""
+    """The invite's connection closed: end its session (and its open sockets) and summarise it."""
     active = rt.recordings.pop(session_id, None) if session_id is not None else None
     if active is None:
         return
-    detach(active, interrupted=False)
+    try:
+        detach(active, interrupted=False)
+    except RecorderError as exc:  # the session is marked interrupted; the stream's end goes on
+        log.error("session %s: %s", active.session_id, exc)
+        return
+    finally:
+        rt.grants.end_session(active.session_id, "the session stopped: the patient's connection closed")
     store.audit(actor="invite", action="stop", session_id=active.session_id)
     if store.get_session(active.session_id).n_frames:
         summarise_session(store, active.session_id, latency_ms=active.latency_ms)
@@ -158,7 +164,11 @@ def invite_stream_ended(rt: Runtime, store: Store, session_id: str | None) -> No
 async def stop_all_recordings(rt: Runtime, *, reason: str) -> None:
     """At shutdown: end every recording (as interrupted: nobody stopped it)."""
     for active in list(rt.recordings.values()):
-        await asyncio.to_thread(detach, active, interrupted=True, reason=reason)
+        try:
+            await asyncio.to_thread(detach, active, interrupted=True, reason=reason)
+        except RecorderError as exc:  # marked interrupted already; end the others
+            log.error("session %s: %s", active.session_id, exc)
+        rt.grants.end_session(active.session_id, "the session ended: the server shut down")
     rt.recordings.clear()
 
 

@@ -1,0 +1,185 @@
+"""The open sockets' grants and their re-check (``Grants``, on ``Runtime.grants``).
+
+A WebSocket is admitted once, at its handshake; what admitted it can end later. Every open viewer
+socket registers a ``Grant``: who opened it (``actor``: ``key:<id>``, also for a ticket, which
+carries the key's actor; ``invite:<id>``), the session it watches and the recording it follows,
+an invite's expiry. The grant is ended, and the socket closed with an ``end`` message:
+
+- when its session stops (``end_session``, called by the routes that stop a recording, and the
+  re-check: the session is no longer recording the same ``ActiveRecording``), is deleted or its
+  subject erased: close code ``CLOSE_ENDED`` (1000, do not retry);
+- when its key is revoked or its invite expires or is revoked (the re-check, every
+  ``CHECK_INTERVAL_S``, or ``revoke_key``/``revoke_invite`` events): ``CLOSE_REVOKED`` (1008, do
+  not retry with the same credential). A revoked key found by the re-check is also forgotten by
+  the verified-key cache (``Runtime.key_gate.invalidate``), so REST refuses it at once too.
+
+The re-check never runs scrypt: keys are looked up by id in the store's key list, an invite's
+expiry is the one read at the handshake. A key id the store does not know (keys verified
+elsewhere, e.g. a fixed test verifier) is left alone. Ending a grant is thread-safe (routes run
+in the thread pool); its socket is closed on the loop that opened it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from service.store import NotFoundError, Store
+
+if TYPE_CHECKING:
+    from service.server.runtime import Runtime
+
+__all__ = ["CHECK_INTERVAL_S", "CLOSE_ENDED", "CLOSE_REVOKED", "Grant", "Grants"]
+
+log = logging.getLogger("jointangles")
+
+CHECK_INTERVAL_S = 0.5
+CLOSE_ENDED = 1000  # the session the socket watched ended: nothing more to send
+CLOSE_REVOKED = 1008  # the key was revoked or the invite expired or was revoked
+
+End = Callable[[int, str], None]  # end(close code, reason), called on the socket's loop
+
+
+@dataclass(eq=False, slots=True)
+class Grant:
+    """One open socket's grant. ``recording`` is the ``ActiveRecording`` a session socket follows
+    (compared by identity); ``expires_at`` an invite's expiry in Unix seconds."""
+
+    actor: str
+    end_socket: End
+    loop: asyncio.AbstractEventLoop
+    session_id: str | None = None
+    recording: object | None = None
+    expires_at: float | None = None
+    ended: bool = field(default=False)
+
+    @property
+    def key_id(self) -> str | None:
+        return self.actor[4:] if self.actor.startswith("key:") else None
+
+    @property
+    def invite_id(self) -> str | None:
+        return self.actor[7:] if self.actor.startswith("invite:") else None
+
+    def end(self, code: int, reason: str) -> None:
+        """Close the socket with ``code`` and ``reason`` (once; from any thread)."""
+        if self.ended:
+            return
+        self.ended = True
+        with contextlib.suppress(RuntimeError):  # the loop is closed: so is the socket
+            self.loop.call_soon_threadsafe(self.end_socket, code, reason)
+
+
+class Grants:
+    """The registry of open sockets' grants (see module docstring)."""
+
+    def __init__(self, *, clock: Callable[[], float] = time.time,
+                 interval_s: float = CHECK_INTERVAL_S) -> None:
+        if not interval_s > 0:
+            raise ValueError(f"Grants: interval_s: expected seconds > 0, got {interval_s!r}")
+        self.interval_s = interval_s
+        self._clock = clock
+        self._open: set[Grant] = set()
+        self._lock = threading.Lock()
+
+    def open(self, actor: str, end_socket: End, *, session_id: str | None = None,
+             recording: object | None = None, expires_at: float | None = None) -> Grant:
+        """Register an open socket (call on its loop); ``close`` it when the socket ends."""
+        grant = Grant(actor, end_socket, asyncio.get_running_loop(), session_id, recording, expires_at)
+        with self._lock:
+            self._open.add(grant)
+        return grant
+
+    def close(self, grant: Grant) -> None:
+        with self._lock:
+            self._open.discard(grant)
+
+    def snapshot(self) -> list[Grant]:
+        with self._lock:
+            return [g for g in self._open if not g.ended]
+
+    def end_session(self, session_id: str, reason: str) -> int:
+        """End the sockets watching ``session_id`` (it stopped, ...); how many."""
+        found = [g for g in self.snapshot() if g.session_id == session_id]
+        for g in found:
+            g.end(CLOSE_ENDED, reason)
+        return len(found)
+
+    def revoke_key(self, key_id: str) -> int:
+        """End the sockets a key opened (with the key or its tickets); how many."""
+        found = [g for g in self.snapshot() if g.key_id == key_id]
+        for g in found:
+            g.end(CLOSE_REVOKED, "the API key was revoked")
+        return len(found)
+
+    def revoke_invite(self, invite_id: str) -> int:
+        """End the sockets an invite opened; how many."""
+        found = [g for g in self.snapshot() if g.invite_id == invite_id]
+        for g in found:
+            g.end(CLOSE_REVOKED, "the invite was revoked")
+        return len(found)
+
+    def check(self, store: Store, recordings: Mapping[str, object]) -> list[tuple[Grant, int, str]]:
+        """Which open grants have ended, with their close code and reason (blocking: the store);
+        the caller ends them (``Grant.end``)."""
+        grants = self.snapshot()
+        out: list[tuple[Grant, int, str]] = []
+        now = self._clock()
+        revoked: set[str] = set()
+        if any(g.key_id for g in grants):
+            revoked = {k.id for k in store.list_api_keys() if not k.active}
+        invites_revoked = _revoked_invites(store, {g.session_id for g in grants if g.invite_id})
+        for g in grants:
+            if g.key_id is not None and g.key_id in revoked:
+                out.append((g, CLOSE_REVOKED, "the API key was revoked"))
+            elif g.invite_id is not None and g.invite_id in invites_revoked:
+                out.append((g, CLOSE_REVOKED, "the invite was revoked"))
+            elif g.expires_at is not None and not now < g.expires_at:
+                out.append((g, CLOSE_REVOKED, "the invite expired"))
+            elif g.session_id is not None and recordings.get(g.session_id) is not g.recording:
+                out.append((g, CLOSE_ENDED, _session_end(store, g.session_id)))
+        return out
+
+    async def watch(self, rt: Runtime) -> None:
+        """Re-check every ``interval_s`` until cancelled (the app's lifespan runs it)."""
+        while True:
+            await asyncio.sleep(self.interval_s)
+            if not self.snapshot():
+                continue
+            try:
+                ended = await asyncio.to_thread(self.check, rt.store, rt.recordings)
+            except Exception as exc:  # the store is down for a moment: check again next time
+                log.warning("grants: re-check failed: %s", exc)
+                continue
+            invalidate = rt.key_gate.invalidate
+            for grant, code, reason in ended:
+                if grant.key_id is not None and code == CLOSE_REVOKED:
+                    invalidate(grant.key_id)  # the verified-key cache forgets the key now
+                grant.end(code, reason)
+
+
+def _revoked_invites(store: Store, session_ids: set[str | None]) -> set[str]:
+    """Revoked invite ids of ``session_ids``, where the store can list invites by session."""
+    lister: Any = getattr(store, "list_invites", None)
+    if not callable(lister):
+        return set()
+    out: set[str] = set()
+    for sid in session_ids:
+        if sid is not None:
+            with contextlib.suppress(NotFoundError):
+                out |= {i.id for i in lister(sid) if getattr(i, "revoked_at", None) is not None}
+    return out
+
+
+def _session_end(store: Store, session_id: str) -> str:
+    try:
+        state = store.get_session(session_id).state.value
+    except NotFoundError:
+        return "the session was deleted"
+    return f"the session ended ({state})"
