@@ -32,11 +32,14 @@ def ticket(body: TicketRequest, rt: RuntimeDep,
            access: Annotated[Access, requires("write_sessions")]) -> TicketResponse:
     """A single-use ticket for one WebSocket path (browsers cannot send headers there); the
     caller's role must be allowed on that path (watching: clinician/admin, and a session's
-    own device for ``/ws/sessions/{id}``; ingest, camera: device/admin)."""
+    own device for ``/ws/sessions/{id}``: another's session answers 404, as a missing one;
+    ingest, camera: device/admin)."""
     action = {"/ws/ingest": "ingest", "/ws/camera": "camera"}.get(body.path, "read_streams")
     watched = watched_session(body.path)
-    if not (allowed(access.role, action)
-            or (watched is not None and may_watch_session(rt.store, access, watched))):
-        raise HTTPException(403, f"role {access.role!r} may not open {body.path}")
+    if not allowed(access.role, action):
+        if watched is None:
+            raise HTTPException(403, f"role {access.role!r} may not open {body.path}")
+        if not may_watch_session(rt.store, access, watched):
+            raise HTTPException(404, f"no session {watched!r}")
     return TicketResponse(ticket=rt.tickets.issue(access, body.path), path=body.path,
                           expires_in_s=rt.tickets.ttl_s)

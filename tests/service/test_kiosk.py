@@ -144,16 +144,16 @@ def test_a_kiosk_cannot_read_other_sessions(store: SqliteStore) -> None:
             with pytest.raises(InvalidStatus):
                 connect(f"ws://{addr}/ws/sessions/{sid}", additional_headers=bearer(key)).close()
             refused = http.post("/api/tickets", json={"path": f"/ws/sessions/{sid}"}, headers=bearer(key))
-            assert refused.status_code == 403
+            assert refused.status_code == 404  # as for a missing session: nothing learnt about ids
         with connect(f"ws://{addr}/ws/sessions/{mine}", additional_headers=bearer(kiosk)) as ws:
             assert json.loads(ws.recv(timeout=30))["type"] == "hello"
         time.sleep(1.0)
         for sid in (mine, theirs):
             assert http.post(f"/api/sessions/{sid}/stop", headers=bearer(clin)).status_code == 200
         missing = "0" * 32
-        for sid in (theirs, imported.json()["id"], missing):  # 403 alike: nothing learnt about ids
+        for sid in (theirs, imported.json()["id"], missing):  # 404 alike: nothing learnt about ids
             for path in ("", "/summary", "/angles.csv", "/angles.mot"):
-                assert http.get(f"/api/sessions/{sid}{path}", headers=bearer(kiosk)).status_code == 403
+                assert http.get(f"/api/sessions/{sid}{path}", headers=bearer(kiosk)).status_code == 404
         assert http.get("/api/sessions", headers=bearer(kiosk)).status_code == 403
         assert http.get(f"/api/sessions/{mine}/summary", headers=bearer(kiosk)).status_code == 200
         # the importing device reads its import; a clinician reads everything and lists it

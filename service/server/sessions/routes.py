@@ -2,7 +2,9 @@
 delete; a subject's erasure and progress; the audit log and the shipped calibrations.
 
 Every read, export or deletion of a session is written to the audit log with the caller's key
-id. Who may read a session is ``rules.may_read_session``; what recording does is ``recording``.
+id. Who may create, start, stop, read and export a session is ``rules`` (one ownership rule; a
+session the caller may not act on answers 404, as a missing one); what recording does is
+``recording``. A stop ends the session's open sockets (``Runtime.grants``).
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ from fastapi.responses import PlainTextResponse, Response
 
 from core.io.motfile import write_csv, write_mot
 from core.tables import load_table, shipped_tables
-from service.server.access import Access, allowed, requires
+from service.server.access import Access, requires
+from service.server.ingest.link import HubDep, IngestHub
 from service.server.runtime import RuntimeDep
 from service.server.sessions.models import (
     InviteCreate,
@@ -29,8 +32,16 @@ from service.server.sessions.models import (
     session_out,
 )
 from service.server.sessions.recording import attach, detach, stream_provenance, summarise_session
-from service.server.sessions.rules import CREATED_BY, may_read_session
-from service.store import InviteScope, NotFoundError, Session, SessionState, SessionStateError, Store
+from service.server.sessions.rules import CREATED_BY, may_create_on, may_read_session, may_record_on
+from service.store import (
+    InviteScope,
+    NotFoundError,
+    RecorderError,
+    Session,
+    SessionState,
+    SessionStateError,
+    Store,
+)
 
 __all__ = ["router"]
 
@@ -45,26 +56,31 @@ def _get(store: Store, session_id: str) -> Session:
 
 
 def _readable(store: Store, session_id: str, access: Access) -> Session:
-    """The session if ``access`` may read it (``may_read_session``); else 404 for a reader of
-    every session, 403 for anyone else (who learns nothing about others' session ids)."""
+    """The session if ``access`` may act on it (``rules.may_read_session``); else 404, as for a
+    missing one, so a device learns nothing about others' session ids."""
     session = None
     with contextlib.suppress(NotFoundError):
         session = store.get_session(session_id)
     if session is not None and may_read_session(access, session):
         return session
-    if allowed(access.role, "read_sessions"):
-        raise HTTPException(404, f"no session {session_id!r}")
-    raise HTTPException(403, f"role {access.role!r} may read only the sessions it created")
+    raise HTTPException(404, f"no session {session_id!r}")
+
+
+def _owner(hub: IngestHub, stream_id: str) -> str | None:
+    """The actor ingesting ``stream_id`` (its ingest or camera link), None for none (``live``)."""
+    link = hub.links.get(stream_id)
+    return None if link is None else link.access.actor
 
 
 @router.post("/api/sessions", tags=["sessions"], status_code=201)
-def create(body: SessionCreate, rt: RuntimeDep,
+def create(body: SessionCreate, rt: RuntimeDep, hub: HubDep,
            access: Annotated[Access, requires("write_sessions")]) -> SessionOut:
-    """A new session for a subject pseudonym; consent is recorded with it."""
+    """A new session for a subject pseudonym; consent is recorded with it. A device: only on
+    ``live`` or a stream it ingests itself."""
     if not body.consent.given:
         raise HTTPException(422, "consent.given must be true to record a session")
     stream = rt.streams.get(body.stream)
-    if stream is None:
+    if stream is None or not may_create_on(access, body.stream, _owner(hub, body.stream)):
         raise HTTPException(404, f"no live stream {body.stream!r}")
     prov = stream_provenance(rt, stream, {CREATED_BY: access.actor})
     session = rt.store.create_session(subject=body.subject, exercise=body.exercise, notes=body.notes,
@@ -74,12 +90,16 @@ def create(body: SessionCreate, rt: RuntimeDep,
 
 
 @router.post("/api/sessions/{session_id}/start", tags=["sessions"])
-def start(session_id: str, rt: RuntimeDep,
+def start(session_id: str, rt: RuntimeDep, hub: HubDep,
           access: Annotated[Access, requires("write_sessions")]) -> SessionOut:
-    """Start recording the session's stream (it must be producing frames)."""
+    """Start recording the session's stream (it must be producing frames). A device: only its
+    own session, on ``live`` or a stream it still ingests itself."""
     store = rt.store
-    session = _get(store, session_id)
-    stream = rt.streams.get(str(session.provenance.get("stream", "live")))
+    session = _readable(store, session_id, access)
+    stream_id = str(session.provenance.get("stream", "live"))
+    if not may_record_on(access, session, _owner(hub, stream_id)):
+        raise HTTPException(404, f"no session {session_id!r}")
+    stream = rt.streams.get(stream_id)
     if stream is None or stream.extractor.info is None:
         raise HTTPException(409, "the session's stream has no frames yet; try again shortly")
     if session_id in rt.recordings:
@@ -95,13 +115,24 @@ def start(session_id: str, rt: RuntimeDep,
 @router.post("/api/sessions/{session_id}/stop", tags=["sessions"])
 def stop(session_id: str, rt: RuntimeDep,
          access: Annotated[Access, requires("write_sessions")]) -> SessionOut:
-    """Stop recording; the summary is computed from the raw series."""
+    """Stop recording; the summary is computed from the raw series; the session's sockets end.
+    A device: only its own session. 409 when the recorder had failed (the session is then
+    interrupted; what was stored before the failure stays readable)."""
     store = rt.store
-    session = _get(store, session_id)
+    session = _readable(store, session_id, access)
     active = rt.recordings.pop(session_id, None)
     if active is None:
         raise HTTPException(409, f"session {session_id} is not recording (state {session.state.value})")
-    detach(active, interrupted=False)
+    try:
+        detach(active, interrupted=False)
+    except RecorderError as exc:
+        store.audit(actor=access.actor, action="stop", session_id=session_id, subject=session.subject,
+                    detail={"failed": str(exc)[:300]})
+        raise HTTPException(409, f"session {session_id}: the recording had failed, so the session is "
+                                 f"marked interrupted, not stopped ({exc}; cause: {exc.__cause__!r:.200}); "
+                                 f"the frames stored before the failure can be read") from None
+    finally:
+        rt.grants.end_session(session_id, "the session stopped")
     store.audit(actor=access.actor, action="stop", session_id=session_id, subject=session.subject)
     if store.get_session(session_id).n_frames:
         summarise_session(store, session_id, latency_ms=active.latency_ms)

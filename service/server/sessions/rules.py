@@ -1,35 +1,75 @@
-"""Who may read or watch which session: ``may_read_session`` and its live-stream forms.
+"""The one ownership rule: who may create, start, stop, read, watch and export which session.
 
-A role allowed to read sessions (clinician, admin) reads every one; a ``device`` key reads only
-the sessions it created (its provenance's ``created_by``), so a kiosk can show the summary and
-exports of what it recorded and nothing else.
+- A role allowed to read sessions (clinician, admin) acts on every session and may create one on
+  any live stream, as before.
+- A ``device`` key may create a session only on the service's own source (``live``) and on a
+  stream it ingests itself (the stream's ingest ``Link`` was opened by the same key), and may
+  start, stop, read, watch and export only the sessions it created (its actor is the session's
+  provenance ``created_by``); it starts one only while the session's stream is still ``live`` or
+  its own. Anything else is answered as if the session did not exist (404), so a device learns
+  nothing about other sessions' ids.
+- An invite (``Access.session_id`` set) only watches or feeds its own session; it never creates or
+  owns one, and nor does a key without a readable id (``key:unknown``).
+
+Routes and sockets use these functions and nothing else; ``owner`` arguments are the ``actor`` of
+the access that ingests a stream (``None``: no ingest connection, e.g. ``live``).
 """
 
 from __future__ import annotations
 
 from service.server.access import Access, allowed
+from service.server.runtime import LIVE_STREAM
 from service.store import NotFoundError, Session, Store
 
-__all__ = ["CREATED_BY", "may_read_session", "may_watch_session", "watched_session"]
+__all__ = ["CREATED_BY", "may_create_on", "may_read_session", "may_record_on", "may_watch_session",
+           "watched_session"]
 
 #: The provenance key naming who created a session: the creator's ``Access.actor`` (``key:<id>``).
 CREATED_BY = "created_by"
 
 
-def may_read_session(access: Access, session: Session, *, action: str = "read_sessions") -> bool:
-    """Whether ``access`` may read ``session``: its record, summary and exports, or with
-    ``action="read_streams"`` its live frames while it records.
+def _is_key(access: Access) -> bool:
+    """A caller identified by one readable API key (not an invite, not ``key:unknown``)."""
+    return (access.session_id is None and access.actor.startswith("key:")
+            and access.actor != "key:unknown")
 
-    A role allowed to ``action`` (clinician, admin) reads every session; a ``device`` key only
-    the sessions it created (``created_by`` in the provenance equals its actor). An invite has
-    its own rule (its session's stream only) and never counts as a creator; nor does a key
-    without a readable id (``key:unknown``), which would not tell two keys apart.
+
+def may_create_on(access: Access, stream_id: str, owner: str | None) -> bool:
+    """Whether ``access`` may create a session on stream ``stream_id``, ingested by ``owner``."""
+    if access.session_id is not None:
+        return False
+    if allowed(access.role, "read_sessions"):
+        return True
+    return (access.role == "device" and _is_key(access)
+            and (stream_id == LIVE_STREAM or owner == access.actor))
+
+
+def may_read_session(access: Access, session: Session, *, action: str = "read_sessions") -> bool:
+    """Whether ``access`` may act on ``session``: read its record, summary and exports, start and
+    stop it, or with ``action="read_streams"`` watch its live frames.
+
+    A role allowed to ``action`` (clinician, admin) acts on every session; a ``device`` key only
+    on the sessions it created; an invite watches only its own session (``read_streams``).
     """
+    if access.session_id is not None:
+        return action == "read_streams" and access.session_id == session.id
     if allowed(access.role, action):
         return True
     creator = session.provenance.get(CREATED_BY)
-    return (access.role == "device" and access.session_id is None and isinstance(creator, str)
-            and creator.startswith("key:") and creator != "key:unknown" and creator == access.actor)
+    return (access.role == "device" and _is_key(access) and isinstance(creator, str)
+            and creator == access.actor)
+
+
+def may_record_on(access: Access, session: Session, owner: str | None) -> bool:
+    """Whether ``access`` may start ``session`` now, its stream being ingested by ``owner``: it
+    may act on the session, and a device only while the stream is ``live`` or its own (a stream
+    name freed and claimed by another key is not the creator's stream any more)."""
+    if not may_read_session(access, session) or access.session_id is not None:
+        return False
+    if allowed(access.role, "read_sessions"):
+        return True
+    stream_id = str(session.provenance.get("stream", LIVE_STREAM))
+    return stream_id == LIVE_STREAM or owner == access.actor
 
 
 def watched_session(path: str) -> str | None:
@@ -41,7 +81,7 @@ def watched_session(path: str) -> str | None:
 
 def may_watch_session(store: Store, access: Access, session_id: str) -> bool:
     """``may_read_session`` for the live frames of ``session_id`` (False for no such session)."""
-    if allowed(access.role, "read_streams"):
+    if access.session_id is None and allowed(access.role, "read_streams"):
         return True
     try:
         session = store.get_session(session_id)
