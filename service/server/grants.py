@@ -172,7 +172,8 @@ def _revoked_invites(store: Store, session_ids: set[str | None]) -> set[str]:
     out: set[str] = set()
     for sid in session_ids:
         if sid is not None:
-            with contextlib.suppress(NotFoundError):
+            # another shape of list_invites than (session_id) -> [Invite]: expiry still applies
+            with contextlib.suppress(NotFoundError, TypeError, AttributeError):
                 out |= {i.id for i in lister(sid) if getattr(i, "revoked_at", None) is not None}
     return out
 
