@@ -145,10 +145,11 @@ def resolve_access(rt: Runtime, *, key: str | None = None, ticket: str | None = 
     """The caller's ``Access``, or None: from an ``invite`` (checked for ``invite_scope``) if one
     is given, else a ``ticket`` (spent, and valid only for ``path``), else an API ``key`` (or
     anyone, as admin, with ``no_auth``). The first credential given decides; others are ignored.
-    ``client`` (the caller's address) selects the key's failure budget (``Runtime.key_gate``).
+    ``client`` (the caller's address) selects the key's or invite's failure budget (``Runtime.key_gate``).
     May query the store and wait for a key check: call it from a thread in async code."""
     if invite:
-        found = rt.store.verify_invite(invite, scope=invite_scope)
+        found = rt.key_gate.call_blocking(invite, client,
+                                          lambda: rt.store.verify_invite(invite, scope=invite_scope))
         return None if found is None else Access(role="device", actor=f"invite:{found.id}",
                                                  session_id=found.session_id)
     if ticket:
@@ -235,7 +236,8 @@ async def websocket_access(rt: Runtime, websocket: WebSocket, ticket: str | None
     invite = websocket.query_params.get("invite")
     if invite:
         scope = InviteScope.STREAM if watching else InviteScope.INGEST
-        access = await asyncio.to_thread(resolve_access, rt, invite=invite, invite_scope=scope)
+        access = await asyncio.to_thread(resolve_access, rt, invite=invite, invite_scope=scope,
+                                         client=client_address(websocket))
         # sending (ingest, camera) goes to the invite's own session; watching must be of it
         if access is None or (watching and access.session_id != session_id):
             await websocket.close(code=1008, reason="the invite is not valid for this stream")

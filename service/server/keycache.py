@@ -18,14 +18,18 @@ known id with a wrong secret. The gate, in front of the store's verifier:
   So a flood from one address costs at most ``burst`` runs, then one per ``refill_s``; the same
   key from another address has its own full bucket and gets in. The rule for a valid key not yet
   cached arriving from an address whose bucket for that id is empty (a clinic NAT shared with the
-  attacker): it is refused until a token refills, and then gets the next run (the refill is
-  per pair, so it waits at most ``refill_s`` behind an attacker that is not using the same
-  second; one that keeps draining the pair's bucket can delay it, but only from that address).
-- **Bounded threads, two lanes**: scrypt runs in the gate's own pools, never on the event loop and
-  never in the shared default executor or the request thread pool: a *clean* lane of ``threads``
+  attacker): it is refused until the pair's bucket refills a token (``refill_s``) and then takes
+  the next run; an attacker who keeps draining that pair's bucket can delay it, but only from
+  that one address, and never once the key is cached (verified from anywhere in the last ``ttl_s``).
+- **Bounded threads, two lanes**: scrypt runs in the gate's own pools, never on the event loop nor
+  in the shared default executor or request thread pool (callers on the loop await it holding no
+  thread; a caller already in a worker thread waits for it): a *clean* lane of ``threads``
   threads (default 2) for pairs with a full bucket, and a *suspect* lane of one thread for pairs
   that have failed or have a check in flight. A valid key from a clean address therefore never
   queues behind a flood's failures.
+
+Invites are scrypt-checked too: ``call_blocking(token, client, check)`` runs such a check under the
+same budget (per invite id and address) and lanes, without the cache.
 
 Counters (``scrypt_runs``, ``refused``, ``cache_hits``) are plain ints for metrics and tests.
 """
@@ -45,6 +49,7 @@ from typing import Generic, TypeVar
 __all__ = ["KeyGate", "key_id_of"]
 
 R = TypeVar("R")
+T = TypeVar("T")
 
 DEFAULT_TTL_S = 5.0
 DEFAULT_BURST = 3
@@ -55,6 +60,12 @@ def key_id_of(key: str) -> str:
     """The public id of ``jak_<id>_<secret>`` (``"unknown"`` when the token has no such shape)."""
     parts = key.split("_")
     return parts[1] if len(parts) >= 3 else "unknown"
+
+
+def _budget_id(token: str) -> str:
+    """What a failure budget is kept for: ``<prefix>_<id>`` (keys and invites apart), or "unknown"."""
+    parts = token.split("_")
+    return f"{parts[0]}_{parts[1]}"[:40] if len(parts) >= 3 else "unknown"
 
 
 @dataclass(slots=True)
@@ -109,6 +120,26 @@ class KeyGate(Generic[R]):
         found = self._admit(key, client or "")
         return found.result() if isinstance(found, Future) else found
 
+    def call_blocking(self, token: str, client: str | None, check: Callable[[], T | None]) -> T | None:
+        """``check()`` (a scrypt check of ``token``, such as an invite's; None: not valid) under the same
+        failure budget and lanes as keys, but never cached (its answer depends on more than the token:
+        expiry, scope). From a worker thread."""
+        pair = (_budget_id(token), client or "")
+        with self._lock:
+            lane = self._reserve(pair, self._clock())
+        if lane is None:
+            return None
+        try:
+            result = lane.submit(check).result()
+        except BaseException:
+            with self._lock:
+                self._refund(pair)  # the check failed to run (the store is down): not a wrong secret
+            raise
+        if result is not None:
+            with self._lock:
+                self._refund(pair)
+        return result
+
     def invalidate(self, key_id: str) -> int:
         """Forget every cached verification of ``key_id`` (revoked: the next use checks the store).
         Returns how many were forgotten."""
@@ -139,17 +170,28 @@ class KeyGate(Generic[R]):
             running = self._inflight.get(digest)
             if running is not None:
                 return running
-            bucket = self._bucket((kid, client), now)
-            if bucket.tokens < 1.0:
-                self.refused += 1
+            lane = self._reserve((_budget_id(key), client), now)
+            if lane is None:
                 return None
-            suspect = bucket.tokens < self.burst
-            bucket.tokens -= 1.0
-            self.scrypt_runs += 1
-            lane = self._suspect if suspect else self._clean
             future = lane.submit(self._run, key, kid, client, digest)
             self._inflight[digest] = future
         return future
+
+    def _reserve(self, pair: tuple[str, str], now: float) -> ThreadPoolExecutor | None:
+        """Take a token of ``pair``'s budget: the lane to run in, or None when it is spent (lock held)."""
+        bucket = self._bucket(pair, now)
+        if bucket.tokens < 1.0:
+            self.refused += 1
+            return None
+        suspect = bucket.tokens < self.burst
+        bucket.tokens -= 1.0
+        self.scrypt_runs += 1
+        return self._suspect if suspect else self._clean
+
+    def _refund(self, pair: tuple[str, str]) -> None:
+        """Give back a reserved token: the check was not a wrong secret (lock held)."""
+        bucket = self._bucket(pair, self._clock())
+        bucket.tokens = min(float(self.burst), bucket.tokens + 1.0)
 
     def _run(self, key: str, kid: str, client: str, digest: bytes) -> R | None:
         role: R | None = None
@@ -163,8 +205,7 @@ class KeyGate(Generic[R]):
             with self._lock:
                 self._inflight.pop(digest, None)
                 if role is not None or failed:  # only a wrong secret keeps its token spent
-                    bucket = self._bucket((kid, client), now)
-                    bucket.tokens = min(float(self.burst), bucket.tokens + 1.0)
+                    self._refund((_budget_id(key), client))
                 if role is not None:
                     self._remember(digest, _Cached(kid, role, now + self.ttl_s), now)
 

@@ -262,3 +262,25 @@ def test_the_gate_refills_expires_and_never_locks_a_valid_key_out() -> None:
         assert gate.check_blocking(good, "a") == "clinician" and len(calls) == 6
     finally:
         gate.close()
+
+
+def test_invite_checks_share_the_budget_without_the_cache() -> None:
+    """``call_blocking`` (invites): wrong secrets spend the (invite id, address) budget; a valid one
+    does not, and is checked every time (its answer depends on expiry and scope, not the token)."""
+    runs: list[str] = []
+    gate: KeyGate[str] = KeyGate(lambda key: None, burst=2, clock=lambda: 0.0)
+    good, bad = "jai_0123456789ab_" + "g" * 43, "jai_0123456789ab_" + "b" * 43
+
+    def check(token: str) -> str | None:
+        runs.append(token)
+        return "invite" if token == good else None
+
+    try:
+        assert [gate.call_blocking(bad, "a", lambda: check(bad)) for _ in range(5)] == [None] * 5
+        assert runs == [bad, bad] and gate.refused == 3
+        assert [gate.call_blocking(good, "b", lambda: check(good)) for _ in range(3)] == ["invite"] * 3
+        assert runs.count(good) == 3
+        # an API key with the same id from the same address has a budget of its own
+        assert gate.check_blocking("jak_0123456789ab_" + "k" * 43, "a") is None and gate.scrypt_runs == 6
+    finally:
+        gate.close()
