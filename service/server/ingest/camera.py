@@ -57,6 +57,7 @@ from service.server.ingest.link import (
     IngestHub,
     Link,
     Outcome,
+    delivered,
     link_for,
     ready_message,
     receive_hello,
@@ -212,8 +213,8 @@ async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, estimator
             link.received += 1
             try:
                 jpeg, t = decoder.decode(message)
-            except FrameError as exc:
-                reject(link, sub, seq, str(exc))
+            except FrameError as exc:  # answered before the next message: a burst loses no error
+                await delivered(sub, reject(link, sub, seq, str(exc)))
                 continue
             link.accepted += 1
             last_frame = time.monotonic()

@@ -1,13 +1,19 @@
 """Sans-I/O checks of one ingest frame: ``RotationDecoder`` and ``LandmarkDecoder`` turn a msgpack
 message into a ``RotationFrame`` or raise ``FrameError`` with the reason sent back to the client.
 
-Conventions: ``t`` is float64 seconds, finite and increasing; arrays are ``bin`` of little-endian
-float32 (``read_floats``), returned as float64; ``unpack_map``, ``read_time`` and ``read_floats``
-are the pieces the camera's decoder uses too.
+Conventions: ``t`` is float64 seconds, finite, within ``MAX_TIME_S`` of zero and at least
+``MIN_STEP_S`` (1 ms) after the previous accepted frame's, so that the stream's rate (at most
+1 kHz) and every interval downstream are finite; arrays are ``bin`` of little-endian float32
+(``read_floats``), returned as float64, finite and within the range the field documents;
+``unpack_map``, ``read_time`` and ``read_floats`` are the pieces the camera's decoder uses too.
+
+A decoder raises nothing but ``FrameError`` for any message: whatever msgpack raises (malformed,
+truncated, nested too deeply, extension types) is the client's error, not a server fault.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any
 
@@ -19,12 +25,18 @@ from core.rig.landmark_rig import LANDMARKS, SEGMENTS, rig_confidence, rig_rotat
 from core.rotations import inspect_rotations, orthonormalize
 from service.frames import RotationFrame, StreamInfo
 
-__all__ = ["FrameError", "LandmarkDecoder", "RotationDecoder", "is_number", "read_floats", "read_time",
-           "unpack_map"]
+__all__ = ["MAX_TIME_S", "MIN_STEP_S", "FrameError", "LandmarkDecoder", "RotationDecoder", "is_number",
+           "read_floats", "read_time", "unpack_map"]
 
 Float = NDArray[np.float64]
 _MAX_REASON = 200  # characters of a client's own "reason" kept
 _LANDMARK_RANGE_M = 10.0  # |world landmark| beyond this is not MediaPipe world metres
+_ROOT_RANGE_M = 1e6  # |root| beyond this is not a position in metres
+_IMAGE_RANGE = 1e3  # |normalised image landmark| beyond this is not on (or near) the image
+#: The smallest step between frames' ``t`` (seconds): the highest rate a stream can declare is 1 kHz.
+MIN_STEP_S = 1e-3
+#: The largest ``|t|`` (seconds, about 31,700 years): steps of 1 ms stay representable.
+MAX_TIME_S = 1e12
 
 
 class FrameError(ValueError):
@@ -42,10 +54,14 @@ def unpack_map(message: bytes | str, required: tuple[str, ...]) -> dict[str, Any
         raise FrameError("frame: expected a binary msgpack message, got a text message")
     try:
         doc = msgpack.unpackb(message, raw=False)
+    except RecursionError:
+        raise FrameError("frame: not msgpack (nested too deeply)") from None
     except Exception as exc:  # any decoding failure is the client's, never ours
         raise FrameError(f"frame: not msgpack ({type(exc).__name__}: {exc})"[:_MAX_REASON]) from None
     if not isinstance(doc, dict):
         raise FrameError(f"frame: expected a msgpack map, got {type(doc).__name__}")
+    if not all(isinstance(k, str) for k in doc):
+        raise FrameError("frame: expected a msgpack map with string keys")
     missing = [k for k in required if k not in doc]
     if missing:
         raise FrameError(f"frame: missing key(s) {missing}; a frame has {list(required)}")
@@ -53,19 +69,26 @@ def unpack_map(message: bytes | str, required: tuple[str, ...]) -> dict[str, Any
 
 
 def read_time(value: object, last: float) -> float:
-    """``t`` as float64 seconds, finite and after ``last``."""
+    """``t`` as float64 seconds: finite, ``|t| <= MAX_TIME_S``, at least ``MIN_STEP_S`` after ``last``."""
     if not is_number(value):
         raise FrameError(f"t: expected seconds as a number, got {type(value).__name__}")
-    t = float(value)  # type: ignore[arg-type]
+    try:
+        t = float(value)  # type: ignore[arg-type]
+    except OverflowError:
+        t = math.inf
     if not math.isfinite(t):
         raise FrameError(f"t: expected a finite time, got {t}")
-    if not t > last:
-        raise FrameError(f"t: {t:.6f} s is not after the previous frame ({last:.6f} s)")
+    if abs(t) > MAX_TIME_S:
+        raise FrameError(f"t: {t:.6g} s is beyond the {MAX_TIME_S:g} s a capture time may be (seconds, "
+                         f"not milliseconds)")
+    if not t - last >= MIN_STEP_S * (1 - 1e-6):  # 1 ms to within rounding (t = k / 1000 passes)
+        raise FrameError(f"t: {t!r} s is not after the previous frame ({last!r} s) by at least 1 ms; "
+                         f"times must be finite and increase by at least {MIN_STEP_S:g} s")
     return t
 
 
-def read_floats(value: object, n: int, name: str, shape: str) -> Float:
-    """A ``bin`` of ``n`` little-endian float32, finite, as float64."""
+def read_floats(value: object, n: int, name: str, shape: str, limit: float = math.inf) -> Float:
+    """A ``bin`` of ``n`` little-endian float32, finite and ``|v| <= limit``, as float64."""
     if not isinstance(value, bytes):
         raise FrameError(f"{name}: expected bin of {n} little-endian float32 ({shape}), got "
                          f"{type(value).__name__}")
@@ -74,7 +97,18 @@ def read_floats(value: object, n: int, name: str, shape: str) -> Float:
     arr = np.frombuffer(value, dtype="<f4").astype(np.float64)
     if not np.isfinite(arr).all():
         raise FrameError(f"{name}: {int((~np.isfinite(arr)).sum())} non-finite value(s)")
+    if limit < math.inf and np.abs(arr).max(initial=0.0) > limit:
+        raise FrameError(f"{name}: a value of {np.abs(arr).max():.3g}; expected at most {limit:g} in size")
     return arr
+
+
+def _shown(value: object) -> str:
+    """A client's value as a short string for a reason (never the whole message)."""
+    try:
+        text = repr(value)
+    except RecursionError:  # pragma: no cover - msgpack nests at most 1024 deep
+        text = f"<a {type(value).__name__} nested too deeply>"
+    return text[:40]
 
 
 def _client_reason(value: object, default: str) -> str:
@@ -121,13 +155,14 @@ class RotationDecoder:
         if value is None:
             return None
         if isinstance(value, bytes):
-            return read_floats(value, 3, "root", "[3]")
+            return read_floats(value, 3, "root", "[3]", _ROOT_RANGE_M)
         if isinstance(value, list) and len(value) == 3 and all(is_number(v) for v in value):
-            root = np.array(value, dtype=np.float64)
-            if np.isfinite(root).all():
-                return root
-        raise FrameError(f"root: expected [x, y, z] finite metres, a bin of 3 float32, or null, got "
-                         f"{str(value)[:40]}")
+            with contextlib.suppress(OverflowError):
+                root = np.array([float(v) for v in value], dtype=np.float64)
+                if np.isfinite(root).all() and np.abs(root).max() <= _ROOT_RANGE_M:
+                    return root
+        raise FrameError(f"root: expected [x, y, z] finite metres (at most {_ROOT_RANGE_M:g}), a bin of 3 "
+                         f"float32, or null, got {_shown(value)}")
 
 
 class LandmarkDecoder:
@@ -160,11 +195,15 @@ class LandmarkDecoder:
         vis = doc.get("visibility")
         confidence = None
         if vis is not None:
-            confidence = rig_confidence(read_floats(vis, self.N, "visibility", f"[{self.N}]"))
+            visibility = read_floats(vis, self.N, "visibility", f"[{self.N}]")
+            if not ((visibility >= 0.0) & (visibility <= 1.0)).all():
+                raise FrameError("visibility: expected values in 0..1")
+            confidence = rig_confidence(visibility)
         image = doc.get("image")
         keypoints = None
         if image is not None:
-            normalised = read_floats(image, 3 * self.N, "image", f"[{self.N}, 3]").reshape(self.N, 3)
+            normalised = read_floats(image, 3 * self.N, "image", f"[{self.N}, 3]",
+                                     _IMAGE_RANGE).reshape(self.N, 3)
             keypoints = normalised * self._scale
         R = rig_rotations(world)
         bad = np.flatnonzero(~np.isfinite(R).all(axis=(1, 2)))

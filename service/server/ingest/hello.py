@@ -7,14 +7,22 @@ shipped one (an id, never a path); a named skeleton must be the table's body mod
 segments, rest pose and up axis must be what the extractor accepts (``AngleExtractor``'s own
 construction checks). Landmark streams go through the landmark rig (``RIG_SKELETON``).
 docs/protocol.md ("Ingest", "Browser camera") is the reference for clients.
+
+Neither parser raises anything but ``HelloError``, whatever the text: JSON nested too deeply
+(``RecursionError``), numbers too large for a float (``OverflowError``) and any other failure of
+the checks become a refusal with a reason, never a server fault.
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
+import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal, ParamSpec, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,6 +45,9 @@ Kind = Literal["rotations", "landmarks"]
 RIG_SKELETON, RIG_TABLE = "MediaPipeRig", "mediapipe_landmarks"
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 _SEGMENT = re.compile(r"[^\x00-\x1f]{1,64}")
+_SHOWN = 60  # characters of a client's value quoted in a reason
+_P = ParamSpec("_P")
+_T = TypeVar("_T")
 
 
 class HelloError(ValueError):
@@ -65,30 +76,62 @@ _HELLO_KEYS: dict[str, frozenset[str]] = {
 }
 
 
+def _refusing(parse: Callable[_P, _T]) -> Callable[_P, _T]:
+    """``parse`` raising only ``HelloError``: whatever else a check raises becomes a refusal."""
+
+    @functools.wraps(parse)
+    def guarded(*args: _P.args, **kwargs: _P.kwargs) -> _T:
+        try:
+            return parse(*args, **kwargs)
+        except HelloError:
+            raise
+        except (RecursionError, ValueError, TypeError, OverflowError, ArithmeticError, LookupError) as exc:
+            raise HelloError(f"hello: not a valid hello ({type(exc).__name__}: {_show(str(exc))})") from None
+
+    return guarded
+
+
+def _show(value: object) -> str:
+    """``repr(value)`` cut to a few dozen characters (a reason never echoes a whole message)."""
+    try:
+        text = repr(value)
+    except RecursionError:  # pragma: no cover - JSON values nest at most as deep as json.loads allows
+        text = f"<a {type(value).__name__} nested too deeply>"
+    return text if len(text) <= _SHOWN else text[:_SHOWN - 3] + "..."
+
+
+def _load_json(text: str) -> Any:
+    """``json.loads`` whose failures (invalid, nested too deeply) are ``HelloError``."""
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise HelloError("hello: JSON nested too deeply; a hello is one flat JSON object") from None
+    except ValueError as exc:
+        raise HelloError(f"hello: not JSON ({_show(str(exc))})") from None
+
+
+@_refusing
 def parse_hello(text: str, *, max_segments: int = 256) -> IngestSetup:
     """Validate an ingest hello completely (see module docstring); ``HelloError`` says why not."""
-    try:
-        doc = json.loads(text)
-    except ValueError as exc:
-        raise HelloError(f"hello: not JSON ({exc})") from None
+    doc = _load_json(text)
     if not isinstance(doc, dict):
         raise HelloError(f"hello: expected a JSON object, got {type(doc).__name__}")
     if doc.get("type") != "hello":
-        raise HelloError(f"hello: expected type 'hello' first, got {doc.get('type')!r}")
+        raise HelloError(f"hello: expected type 'hello' first, got {_show(doc.get('type'))}")
     if doc.get("protocol") != PROTOCOL_VERSION:
-        raise HelloError(f"protocol: this server speaks {PROTOCOL_VERSION}, got {doc.get('protocol')!r}")
+        raise HelloError(f"protocol: this server speaks {PROTOCOL_VERSION}, got {_show(doc.get('protocol'))}")
     kind = doc.get("kind")
-    if kind not in _HELLO_KEYS:
-        raise HelloError(f"kind: expected 'rotations' or 'landmarks', got {kind!r}")
+    if not isinstance(kind, str) or kind not in _HELLO_KEYS:
+        raise HelloError(f"kind: expected 'rotations' or 'landmarks', got {_show(kind)}")
     unknown = sorted(set(doc) - _HELLO_KEYS[kind])
     if unknown:
-        raise HelloError(f"hello: unknown field(s) {unknown} for kind {kind!r}; expected some of "
+        raise HelloError(f"hello: unknown field(s) {_show(unknown)} for kind {kind!r}; expected some of "
                          f"{sorted(_HELLO_KEYS[kind])}")
     name = _stream_name(doc.get("stream"))
     estimator = doc.get("estimator", "ingest" if kind == "rotations" else "browser-mediapipe")
     if not (isinstance(estimator, str) and _NAME.fullmatch(estimator)):
         raise HelloError(f"estimator: expected a short name (letters, digits, '_', '.', '-'), got "
-                         f"{estimator!r}")
+                         f"{_show(estimator)}")
     table = _hello_table(doc.get("table") or (RIG_TABLE if kind == "landmarks" else None))
     body_model = _hello_skeleton(doc.get("skeleton"), table)
     if kind == "landmarks":
@@ -109,20 +152,18 @@ def parse_hello(text: str, *, max_segments: int = 256) -> IngestSetup:
     return IngestSetup(kind="rotations", name=name, info=info, table=table)
 
 
+@_refusing
 def parse_camera_hello(text: str) -> tuple[str | None, Table]:
     """A browser camera's hello: ``{"type": "hello", "protocol": 1, "stream"?, "table"?}`` ->
     (stream name or None, the table: a landmark-rig table, default mediapipe_landmarks)."""
-    try:
-        doc = json.loads(text)
-    except ValueError as exc:
-        raise HelloError(f"hello: not JSON ({exc})") from None
+    doc = _load_json(text)
     if not isinstance(doc, dict) or doc.get("type") != "hello":
         raise HelloError("hello: expected a JSON object with type 'hello' first")
     if doc.get("protocol") != PROTOCOL_VERSION:
-        raise HelloError(f"protocol: this server speaks {PROTOCOL_VERSION}, got {doc.get('protocol')!r}")
+        raise HelloError(f"protocol: this server speaks {PROTOCOL_VERSION}, got {_show(doc.get('protocol'))}")
     unknown = sorted(set(doc) - {"type", "protocol", "stream", "table"})
     if unknown:
-        raise HelloError(f"hello: unknown field(s) {unknown}; expected some of ['protocol', 'stream', "
+        raise HelloError(f"hello: unknown field(s) {_show(unknown)}; expected some of ['protocol', 'stream', "
                          f"'table', 'type']")
     name = _stream_name(doc.get("stream"))
     table = _hello_table(doc.get("table") or RIG_TABLE)
@@ -138,14 +179,14 @@ def _stream_name(name: object) -> str | None:
     if name is None or (isinstance(name, str) and _NAME.fullmatch(name)):
         return name
     raise HelloError(f"stream: expected 1-64 letters, digits, '_', '.', '-' (starting with a letter or "
-                     f"digit), got {name!r}")
+                     f"digit), got {_show(name)}")
 
 
 def _hello_table(value: object) -> Table:
     if value is None:
         raise HelloError(f"table: required for kind 'rotations' (one of {sorted(shipped_tables())})")
     if not isinstance(value, str) or value not in shipped_tables():  # ids only, never a path
-        raise HelloError(f"table: no table {value!r}; this server has {sorted(shipped_tables())}")
+        raise HelloError(f"table: no table {_show(value)}; this server has {sorted(shipped_tables())}")
     try:
         return load_table(value)
     except (SchemaError, ValueError, OSError) as exc:  # pragma: no cover - a broken installation
@@ -161,7 +202,7 @@ def _hello_skeleton(value: object, table: Table) -> str:
     model = files.get(value) if isinstance(value, str) else None
     model = model or (value if isinstance(value, str) and value in shipped_skeletons() else None)
     if model is None:
-        raise HelloError(f"skeleton: unknown {value!r}; known are {sorted(files)} (or their body models "
+        raise HelloError(f"skeleton: unknown {_show(value)}; known are {sorted(files)} (or their body models "
                          f"{sorted(files.values())})")
     if model != body_model:
         raise HelloError(f"skeleton: {value!r} ({model}) does not match table {table.id!r}, which is for "
@@ -176,8 +217,8 @@ def _segments(value: object, max_segments: int) -> tuple[str, ...]:
         raise HelloError(f"segments: {len(value)} names exceed the limit of {max_segments}")
     bad = [v for v in value if not (isinstance(v, str) and _SEGMENT.fullmatch(v))]
     if bad:
-        raise HelloError(f"segments: expected names of 1-64 printable characters, got {bad[:3]!r}")
-    dup = sorted({v for v in value if value.count(v) > 1})
+        raise HelloError(f"segments: expected names of 1-64 printable characters, got {_show(bad[:3])}")
+    dup = sorted({v for v in value if value.count(v) > 1})[:8]
     if dup:
         raise HelloError(f"segments: names must be unique, {dup} repeat")
     return tuple(value)
@@ -188,20 +229,25 @@ def _rest(value: object, n: int) -> Float | None:
         return None
     try:
         rest = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise HelloError(f"rest: expected [{n}][3][3] numbers (one rotation per segment) or null") from None
     if rest.shape != (n, 3, 3):
         raise HelloError(f"rest: expected shape [{n}, 3, 3] (one rotation per segment), got "
                          f"{list(rest.shape)}")
+    if not np.isfinite(rest).all():
+        raise HelloError("rest: expected finite numbers (one rotation per segment)")
     return rest
 
 
 def _up(value: object) -> tuple[float, float, float] | None:
     if value is None:
         return None
-    if not (isinstance(value, list) and len(value) == 3 and all(is_number(v) for v in value)):
-        raise HelloError(f"up: expected [x, y, z] (a unit vector) or null, got {value!r}")
-    return (float(value[0]), float(value[1]), float(value[2]))
+    if isinstance(value, list) and len(value) == 3 and all(is_number(v) for v in value):
+        with contextlib.suppress(OverflowError):
+            up = (float(value[0]), float(value[1]), float(value[2]))
+            if all(math.isfinite(v) for v in up):
+                return up
+    raise HelloError(f"up: expected [x, y, z] (a unit vector of finite numbers) or null, got {_show(value)}")
 
 
 def _image_size(value: object) -> tuple[int, int] | None:
@@ -209,7 +255,7 @@ def _image_size(value: object) -> tuple[int, int] | None:
         return None
     if not (isinstance(value, list) and len(value) == 2
             and all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 16384 for v in value)):
-        raise HelloError(f"image_size: expected [width, height] in pixels or null, got {value!r}")
+        raise HelloError(f"image_size: expected [width, height] in pixels or null, got {_show(value)}")
     return (value[0], value[1])
 
 

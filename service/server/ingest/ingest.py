@@ -6,7 +6,10 @@
   ``/ws/streams/{id}``. It is removed, and its viewers sent an ``end``, when the connection closes.
 - Then one msgpack frame per message, checked by ``decoders.RotationDecoder`` /
   ``LandmarkDecoder``; a bad frame is answered with ``{"type": "error", "seq": n, "reason": ...}``
-  and counted, and the connection stays up. A message over the size limit closes it with 1009.
+  and counted (every one: the next message is read once the error has left the queue), and the
+  connection stays up. ``seq`` is the server's count of the client's messages after the hello
+  (from 0, text messages included), so a message that cannot be parsed at all has one too. A
+  message over the size limit closes it with 1009.
 - Kind ``landmarks`` (a browser running MediaPipe itself) goes through the server's landmark
   rig, as the server's own camera does, and the angle frames come back on the same socket (it is
   a subscriber of its own stream). Both kinds get an ``ack`` with counters at most once per
@@ -28,6 +31,7 @@ from service.server.ingest.link import (
     HubDep,
     IngestHub,
     Outcome,
+    delivered,
     link_for,
     ready_message,
     receive_hello,
@@ -90,11 +94,11 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
             try:
                 stream.process(decoder.decode(message))
             except FrameError as exc:
-                reject(link, sub, seq, str(exc))
+                await delivered(sub, reject(link, sub, seq, str(exc)))
                 continue
             except Exception:  # a bug, not the client's fault: say so, log it, keep the stream
                 log.exception("ingest %s: frame %d could not be processed", stream_id, seq)
-                reject(link, sub, seq, "server error while processing this frame")
+                await delivered(sub, reject(link, sub, seq, "server error while processing this frame"))
                 continue
             link.accepted += 1
             link.repaired = decoder.repaired

@@ -6,6 +6,10 @@ Everything a connection sends goes through one queue and one sender task (latest
 broadcaster's rules), so a client that does not read never blocks the server. A refused
 connection gets an ``error`` (seq null) and a close: 1008 for a refused hello or access, 1009
 for a message over the size limit, 1013 when at capacity or too slow, 1011 when a task failed.
+
+A refused frame's ``error`` is never dropped by that latest-wins rule: ``reject`` queues it and
+the receive loop awaits ``delivered`` before reading the next message, so a client that sends a
+burst of bad frames is answered for every one (and is slowed to the pace at which it reads).
 """
 
 from __future__ import annotations
@@ -34,13 +38,14 @@ from service.server.protocol import PROTOCOL_VERSION, hello_message
 from service.server.runtime import LIVE_STREAM, Runtime
 
 __all__ = ["CLOSE_SERVER_ERROR", "CLOSE_TOO_BIG", "HubDep", "IngestConfig", "IngestHub", "Link", "Outcome",
-           "error_message", "get_hub", "link_for", "ready_message", "receive_hello", "receive_message",
-           "refuse", "reject", "run_link", "stream_extractor"]
+           "delivered", "error_message", "get_hub", "link_for", "ready_message", "receive_hello",
+           "receive_message", "refuse", "reject", "run_link", "stream_extractor"]
 
 log = logging.getLogger("jointangles.ingest")
 
 CLOSE_TOO_BIG = 1009  # a message over the size limit
 CLOSE_SERVER_ERROR = 1011
+DELIVERY_TIMEOUT_S = 10.0  # ``delivered`` gives up after this (the sender closes a stuck client sooner)
 
 
 @dataclass(frozen=True, slots=True)
@@ -177,11 +182,27 @@ def error_message(seq: int | None, reason: str) -> str:
     return json.dumps({"type": "error", "seq": seq, "reason": reason})
 
 
-def reject(link: Link, sub: Subscriber, seq: int, reason: str) -> None:
-    """Count a refused frame and queue its ``error`` for the client."""
+def reject(link: Link, sub: Subscriber, seq: int, reason: str) -> str:
+    """Count a refused frame and queue its ``error`` for the client; returns the message queued
+    (await ``delivered`` for it before queueing more, or a burst can push it out of the queue)."""
     link.rejected += 1
     link.last_error = reason
-    sub.offer(error_message(seq, reason))
+    message = error_message(seq, reason)
+    sub.offer(message)
+    return message
+
+
+async def delivered(sub: Subscriber, message: bytes | str, timeout_s: float = DELIVERY_TIMEOUT_S) -> None:
+    """Return once ``message`` has left ``sub``'s queue (taken by its sender), the subscriber is
+    closed or ended, or after ``timeout_s``. Polls from the next loop turn to every 10 ms."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    delay = 0.0
+    while any(queued is message for queued in sub.queue):
+        if sub.closed_reason or sub.ended or loop.time() > deadline:
+            return
+        await asyncio.sleep(delay)
+        delay = min(0.01, 2 * delay or 0.0005)
 
 
 async def refuse(websocket: WebSocket, code: int, reason: str) -> None:
