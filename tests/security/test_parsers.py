@@ -73,7 +73,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Fast
     source = WorkerConfig(source=f"replay:{SQUAT}", table="soma_gemx", replay_speed=1.0, loop=False)
     store = SqliteStore(Path(tmp_path_factory.mktemp("data")))
     app = create_app(settings=settings_, store=store, source=source)
-    app.state.ingest.config = IngestConfig(ack_interval_s=0.1)
+    app.state.ingest.config = IngestConfig(ack_interval_s=0.02)  # an example waits for its ack
     handler = ServerLog()
     loggers = [logging.getLogger(name) for name in ("", "uvicorn", "uvicorn.error", "uvicorn.asgi")]
     try:
@@ -210,7 +210,7 @@ def _f32(values: list[float]) -> bytes:
         return np.asarray(values, dtype="<f4").tobytes()
 
 
-times = (st.floats() | st.integers(min_value=-(2**63), max_value=2**64 - 1)
+times = (st.floats() | st.integers(min_value=-(2**63), max_value=2**64 - 1) | st.floats(0.0, 2e-3)
          | st.integers(0, 10).map(lambda k: k * 5e-324) | st.text(max_size=3) | st.none())
 f32s = st.floats(width=32)
 
