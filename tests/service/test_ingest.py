@@ -351,7 +351,8 @@ def _camera(addr: str, ws: ClientConnection, ready: dict[str, Any], jpegs: list[
     assert all(-10 < f["angles"][knee] < 120 for f in valid)
     ts = [f["t"] for f in frames]
     assert ts == sorted(ts) and len(set(ts)) == len(ts)
-    ws.send(camera_frame(5000.0, b"\xff\xd8\xff" + b"\x00" * 100 + b"\xff\xd9"))  # passes the cheap checks
+    sof = b"\xff\xc0\x00\x11\x08\x00\x10\x00\x10\x03\x01\x22\x00\x02\x11\x01\x03\x11\x01"  # 16x16
+    ws.send(camera_frame(5000.0, b"\xff\xd8" + sof + b"\x00" * 100 + b"\xff\xd9"))  # passes the header checks
     assert "do not decode" in next_text(ws, "error")["reason"]
     ws.send(camera_frame(5001.0, b"GIF89a" + b"\x00" * 100))
     assert "not a JPEG" in next_text(ws, "error")["reason"]
