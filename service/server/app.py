@@ -21,7 +21,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
 from service.capture.supervisor import WorkerConfig, WorkerSupervisor
-from service.server import health, metrics, pages, preview, streams, subjects, tickets
+from service.server import admin, health, metrics, pages, preview, streams, subjects, tickets
 from service.server.access import KeyVerifier, TicketBook
 from service.server.broadcast import Broadcaster
 from service.server.ingest import camera, ingest
@@ -61,7 +61,7 @@ def create_app(*, settings: Settings, store: Store, source: WorkerConfig,
     app.state.metrics = metrics.metrics_registry(runtime)
     _error_handlers(app)
     for module in (health, metrics, streams, tickets, preview, session_routes, subjects, session_imports,
-                   pages, ingest, camera):
+                   admin, pages, ingest, camera):
         app.include_router(module.router)
     pages.serve_files(app)
     app.state.ingest = hub = IngestHub(runtime)

@@ -493,6 +493,11 @@ class Store(Protocol):
         """``verify_invite`` and mark it used in one step: succeeds once per token."""
         ...
 
+    def list_invites(self, session_id: str) -> list[Invite]:
+        """The session's invites, oldest first, consumed, expired and revoked ones included (records
+        only: never a token or hash); ``NotFoundError`` for an unknown session."""
+        ...
+
     def revoke_invite(self, invite_id: str) -> None: ...
 
     # -- audit log and erasure ------------------------------------------------------------

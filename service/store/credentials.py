@@ -112,6 +112,14 @@ def consume_invite(conn: sqlite3.Connection, invite: Invite, now: float) -> Invi
     return replace(invite, consumed_at=now) if cur.rowcount == 1 else None
 
 
+def list_invites(conn: sqlite3.Connection, session_id: str) -> list[Invite]:
+    if conn.execute("SELECT 1 FROM sessions WHERE id = ?", (session_id,)).fetchone() is None:
+        raise NotFoundError(f"no session {session_id!r}")
+    rows = conn.execute("SELECT id, session_id, scopes, created_at, expires_at, consumed_at, revoked_at "
+                        "FROM invites WHERE session_id = ? ORDER BY created_at, id", (session_id,)).fetchall()
+    return [_invite(r) for r in rows]
+
+
 def revoke_invite(conn: sqlite3.Connection, invite_id: str, now: float) -> None:
     cur = conn.execute("UPDATE invites SET revoked_at = coalesce(revoked_at, ?) WHERE id = ?",
                        (now, invite_id))

@@ -451,6 +451,11 @@ class SqliteStore:
         with self._tx("IMMEDIATE") as conn:
             return credentials.consume_invite(conn, invite, now)
 
+    def list_invites(self, session_id: str) -> list[Invite]:
+        """The session's invites, oldest first (records only); ``NotFoundError`` for no such session."""
+        with _translated(self.path):
+            return credentials.list_invites(self._conn(), session_id)
+
     def revoke_invite(self, invite_id: str) -> None:
         with self._tx("IMMEDIATE") as conn:
             credentials.revoke_invite(conn, invite_id, self._clock())

@@ -1,0 +1,224 @@
+"""Keys and invites over REST, against a real uvicorn: an admin creates, lists and revokes keys (the
+secret in the create reply only), a revoked key's socket closes within a second and its REST calls
+answer 401; clinicians and devices may not manage keys; a session's invites are listed and revoked
+(a device gets 404 for a session it may not read) and a revoked invite's socket closes within a
+second; the CLI and the routes see the same keys. Each failed before service/server/admin.py
+(issue 12, "Keys and invites over REST": the routes did not exist).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+from websockets.exceptions import InvalidStatus
+from websockets.sync.client import connect
+
+from service.__main__ import main
+from service.capture.supervisor import WorkerConfig
+from service.server.app import create_app
+from service.server.settings import Settings
+from service.store import InviteScope, NotFoundError, Role, SqliteStore
+from tests.security.test_socket_grants import bearer, closed_after, recording
+from tests.service.serving import CONSENT, instance, running, wait_ready
+
+ROOT = Path(__file__).resolve().parents[2]
+SQUAT = ROOT / "examples" / "squat_soma.npz"
+WITHIN_S = 1.0  # a revoked key's or invite's open socket is closed within a second
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Iterator[SqliteStore]:
+    """A real SQLite store in the test's own folder (tests/service/conftest.py's pattern)."""
+    s = SqliteStore(tmp_path / "data")
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def server(store: SqliteStore) -> Iterator[tuple[str, httpx.Client]]:
+    source = WorkerConfig(source=f"replay:{SQUAT}", table="soma_gemx", replay_speed=2.0, loop=True)
+    app = create_app(settings=Settings(instance=instance()), store=store, source=source)
+    with running(app) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
+        wait_ready(http)
+        yield addr, http
+
+
+@pytest.fixture
+def admin(store: SqliteStore) -> tuple[str, str]:
+    """An admin key made in the store: its id and the key."""
+    record, key = store.create_api_key(name="ops", role=Role.ADMIN)
+    return record.id, key
+
+
+def test_an_admin_creates_a_key_that_works_and_is_listed_without_its_secret(
+        server: tuple[str, httpx.Client], admin: tuple[str, str]) -> None:
+    _, http = server
+    admin_id, admin_key = admin
+    made = http.post("/api/keys", headers=bearer(admin_key), json={"name": "Dr E", "role": "clinician"})
+    assert made.status_code == 201, made.text
+    body = made.json()
+    key, key_id = body["key"], body["id"]
+    assert key.startswith(f"jak_{key_id}_") and body["role"] == "clinician" and body["active"] is True
+    assert http.get("/api/streams", headers=bearer(key)).status_code == 200  # the new key works
+    listed = http.get("/api/keys", headers=bearer(admin_key))
+    assert listed.status_code == 200, listed.text
+    rows = {row["id"]: row for row in listed.json()}
+    assert rows[key_id]["name"] == "Dr E" and rows[key_id]["active"] is True and admin_id in rows
+    secret = key.split("_", 2)[2]
+    assert secret not in listed.text and all(set(r) == set(rows[key_id]) for r in rows.values())
+    assert not {"key", "hash", "salt", "secret", "kdf"} & set(rows[key_id])
+    audit = http.get("/api/audit", headers=bearer(admin_key)).json()
+    created = [e for e in audit["items"] if e["action"] == "create_key"]
+    assert created and created[0]["actor"] == f"key:{admin_id}" and created[0]["detail"]["key"] == key_id
+    assert secret not in json.dumps(audit)
+
+
+def test_a_key_revoked_over_rest_closes_its_socket_within_a_second_and_answers_401(
+        server: tuple[str, httpx.Client], admin: tuple[str, str]) -> None:
+    addr, http = server
+    admin_id, admin_key = admin
+    made = http.post("/api/keys", headers=bearer(admin_key), json={"name": "Dr F", "role": "clinician"})
+    key, key_id = made.json()["key"], made.json()["id"]
+    other = http.post("/api/keys", headers=bearer(admin_key), json={"name": "Dr G", "role": "clinician"})
+    assert http.get("/api/streams", headers=bearer(key)).status_code == 200  # now in the verified-key cache
+    with connect(f"ws://{addr}/ws/live", additional_headers=bearer(key)) as live, \
+            connect(f"ws://{addr}/ws/live", additional_headers=bearer(other.json()["key"])) as bystander:
+        for ws in (live, bystander):
+            assert json.loads(ws.recv(timeout=30))["type"] == "hello"
+        revoked = http.delete(f"/api/keys/{key_id}", headers=bearer(admin_key))
+        at_revoke = time.monotonic()
+        assert revoked.status_code == 200, revoked.text
+        assert revoked.json()["active"] is False and revoked.json()["revoked_at"] is not None
+        assert "key" not in revoked.json()
+        at, _ = closed_after(live, 5.0)
+        assert at - at_revoke < WITHIN_S
+        assert live.close_code == 1008 and "revoked" in (live.close_reason or ""), live.close_reason
+        bystander.recv(timeout=5)  # another key's socket goes on
+    assert http.get("/api/streams", headers=bearer(key)).status_code == 401
+    with pytest.raises(InvalidStatus):  # the handshake is refused too
+        connect(f"ws://{addr}/ws/live", additional_headers=bearer(key)).close()
+    again = http.delete(f"/api/keys/{key_id}", headers=bearer(admin_key))  # idempotent
+    assert again.status_code == 200 and again.json()["revoked_at"] == revoked.json()["revoked_at"]
+    assert http.delete("/api/keys/0123456789ab", headers=bearer(admin_key)).status_code == 404
+    assert http.delete("/api/keys/not-an-id", headers=bearer(admin_key)).status_code == 422
+    audit = http.get("/api/audit", headers=bearer(admin_key)).json()["items"]
+    gone = [e for e in audit if e["action"] == "revoke_key" and e["detail"]["key"] == key_id]
+    assert gone and gone[-1]["actor"] == f"key:{admin_id}" and gone[-1]["detail"]["sockets_closed"] == 1
+
+
+def test_clinicians_and_devices_may_not_manage_keys(server: tuple[str, httpx.Client], store: SqliteStore,
+                                                     admin: tuple[str, str]) -> None:
+    _, http = server
+    admin_id, _ = admin
+    for role in (Role.CLINICIAN, Role.DEVICE):
+        key = store.create_api_key(name=f"not admin {role.value}", role=role)[1]
+        assert http.get("/api/keys", headers=bearer(key)).status_code == 403
+        made = http.post("/api/keys", headers=bearer(key), json={"name": "mine", "role": "admin"})
+        assert made.status_code == 403
+        assert http.delete(f"/api/keys/{admin_id}", headers=bearer(key)).status_code == 403
+    assert http.get("/api/keys").status_code == 401
+    assert http.post("/api/keys", json={"name": "x", "role": "admin"}).status_code == 401
+    assert all(k.active for k in store.list_api_keys())
+    assert len(store.list_api_keys()) == 3  # admin, clinician, device: none made
+
+
+def test_an_invite_is_listed_and_revoked_and_its_socket_closes_within_a_second(
+        server: tuple[str, httpx.Client], store: SqliteStore, admin: tuple[str, str]) -> None:
+    addr, http = server
+    clinician = store.create_api_key(name="Dr H", role=Role.CLINICIAN)[1]
+    sid = recording(http, clinician)
+    made = http.post(f"/api/sessions/{sid}/invites", headers=bearer(clinician),
+                     json={"ttl_s": 600, "scopes": ["stream"]})
+    assert made.status_code == 201, made.text
+    token, invite_id = made.json()["token"], made.json()["invite_id"]
+    try:
+        listed = http.get(f"/api/sessions/{sid}/invites", headers=bearer(clinician))
+        assert listed.status_code == 200, listed.text
+        assert [(i["invite_id"], i["state"], i["scopes"]) for i in listed.json()] == [(invite_id, "active",
+                                                                                       ["stream"])]
+        assert token.split("_", 2)[2] not in listed.text and "token" not in listed.json()[0]
+        with connect(f"ws://{addr}/ws/sessions/{sid}?invite={token}") as ws:
+            assert json.loads(ws.recv(timeout=30))["type"] == "hello"
+            revoked = http.delete(f"/api/sessions/{sid}/invites/{invite_id}", headers=bearer(clinician))
+            at_revoke = time.monotonic()
+            assert revoked.status_code == 200, revoked.text
+            assert revoked.json()["state"] == "revoked" and revoked.json()["revoked_at"] is not None
+            at, _ = closed_after(ws, 5.0)
+            assert at - at_revoke < WITHIN_S
+            assert ws.close_code == 1008 and "revoked" in (ws.close_reason or ""), ws.close_reason
+        after = http.get(f"/api/sessions/{sid}/invites", headers=bearer(clinician)).json()
+        assert after[0]["state"] == "revoked"
+        with pytest.raises(InvalidStatus):  # the link is dead
+            connect(f"ws://{addr}/ws/sessions/{sid}?invite={token}").close()
+        audit = http.get("/api/audit", headers=bearer(admin[1]), params={"session_id": sid}).json()["items"]
+        assert {"list_invites", "revoke_invite"} <= {e["action"] for e in audit}
+        assert token.split("_", 2)[2] not in json.dumps(audit)
+    finally:
+        http.post(f"/api/sessions/{sid}/stop", headers=bearer(clinician))
+
+
+def test_invites_follow_the_ownership_rule(server: tuple[str, httpx.Client], store: SqliteStore,
+                                           admin: tuple[str, str]) -> None:
+    """A device gets 404 for a session it may not read and 403 for its own; an invite is revoked
+    only through its own session."""
+    _, http = server
+    clinician = store.create_api_key(name="Dr I", role=Role.CLINICIAN)[1]
+    kiosk = store.create_api_key(name="kiosk 3", role=Role.DEVICE)[1]
+    theirs = http.post("/api/sessions", headers=bearer(clinician),
+                       json={"subject": "P10", "exercise": "squats", "consent": CONSENT}).json()["id"]
+    other = http.post("/api/sessions", headers=bearer(clinician),
+                      json={"subject": "P11", "exercise": "squats", "consent": CONSENT}).json()["id"]
+    own = http.post("/api/sessions", headers=bearer(kiosk),
+                    json={"subject": "P12", "exercise": "squats", "consent": CONSENT}).json()["id"]
+    invite_id = http.post(f"/api/sessions/{theirs}/invites", headers=bearer(clinician),
+                          json={"scopes": ["stream"]}).json()["invite_id"]
+    assert http.get(f"/api/sessions/{theirs}/invites", headers=bearer(kiosk)).status_code == 404
+    assert http.delete(f"/api/sessions/{theirs}/invites/{invite_id}",
+                       headers=bearer(kiosk)).status_code == 404
+    assert http.get(f"/api/sessions/{own}/invites", headers=bearer(kiosk)).status_code == 403
+    assert http.get("/api/sessions/nope/invites", headers=bearer(clinician)).status_code == 404
+    assert http.get(f"/api/sessions/{theirs}/invites").status_code == 401
+    # through another session's path: not found, and the invite stays valid
+    assert http.delete(f"/api/sessions/{other}/invites/{invite_id}",
+                       headers=bearer(clinician)).status_code == 404
+    kept = http.get(f"/api/sessions/{theirs}/invites", headers=bearer(admin[1])).json()
+    assert kept[0]["state"] == "active"
+    assert http.get(f"/api/sessions/{other}/invites", headers=bearer(admin[1])).json() == []
+
+
+def test_the_cli_and_the_routes_share_the_store(server: tuple[str, httpx.Client], store: SqliteStore,
+                                                admin: tuple[str, str], tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    _, http = server
+    data = str(tmp_path / "data")
+    made = http.post("/api/keys", headers=bearer(admin[1]), json={"name": "kiosk 4", "role": "device"}).json()
+    assert main(["keys", "list", "--data-dir", data]) == 0
+    assert f"{made['id']}\tdevice\tactive\tkiosk 4" in capsys.readouterr().out
+    assert main(["keys", "create", "--role", "clinician", "--name", "Dr J", "--data-dir", data]) == 0
+    cli_key = capsys.readouterr().out.strip().splitlines()[-1]
+    rows = {r["id"]: r for r in http.get("/api/keys", headers=bearer(admin[1])).json()}
+    cli_id = cli_key.split("_")[1]
+    assert rows[cli_id]["name"] == "Dr J" and rows[cli_id]["role"] == "clinician"
+    assert http.delete(f"/api/keys/{cli_id}", headers=bearer(admin[1])).status_code == 200
+    assert main(["keys", "list", "--data-dir", data]) == 0
+    assert f"{cli_id}\tclinician\trevoked\tDr J" in capsys.readouterr().out
+
+
+def test_list_invites_in_the_store(store: SqliteStore) -> None:
+    """The store method the routes and the grants' re-check use: records only, oldest first."""
+    with pytest.raises(NotFoundError):
+        store.list_invites("nope")
+    session = store.create_session(subject="P13", consent=CONSENT, provenance={})
+    assert store.list_invites(session.id) == []
+    first = store.create_invite(session.id, ttl_s=60, scopes=frozenset({InviteScope.STREAM}))[0]
+    second = store.create_invite(session.id, ttl_s=60, scopes=frozenset(InviteScope))[0]
+    store.revoke_invite(first.id)
+    listed = store.list_invites(session.id)
+    assert [i.id for i in listed] == [first.id, second.id]
+    assert listed[0].revoked_at is not None and listed[1].revoked_at is None
+    assert listed[1].scopes == frozenset(InviteScope)
