@@ -17,6 +17,11 @@ The re-check never runs scrypt: keys are looked up by id in the store's key list
 expiry is the one read at the handshake. A key id the store does not know (keys verified
 elsewhere, e.g. a fixed test verifier) is left alone. Ending a grant is thread-safe (routes run
 in the thread pool); its socket is closed on the loop that opened it.
+
+Ingest and camera sockets (``kind="ingest"``, ``service.server.ingest.link.run_link``) register
+too, with the invite's session when an invite opened them: they end on a revoked key or an
+expired or revoked invite (1008, an ``error`` first), never on their session's stop, which their
+own close causes (``invite_stream_ended``).
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from service.store import NotFoundError, Store
 if TYPE_CHECKING:
     from service.server.runtime import Runtime
 
-__all__ = ["CHECK_INTERVAL_S", "CLOSE_ENDED", "CLOSE_REVOKED", "Grant", "Grants"]
+__all__ = ["CHECK_INTERVAL_S", "CLOSE_ENDED", "CLOSE_REVOKED", "INGEST", "VIEWER", "Grant", "Grants"]
 
 log = logging.getLogger("jointangles")
 
@@ -43,13 +48,17 @@ CHECK_INTERVAL_S = 0.5
 CLOSE_ENDED = 1000  # the session the socket watched ended: nothing more to send
 CLOSE_REVOKED = 1008  # the key was revoked or the invite expired or was revoked
 
+VIEWER = "viewer"  # /ws/live, /ws/streams/{id}, /ws/sessions/{id}: follows its session's recording
+INGEST = "ingest"  # /ws/ingest, /ws/camera: its session (an invite's) is the one it feeds
+
 End = Callable[[int, str], None]  # end(close code, reason), called on the socket's loop
 
 
 @dataclass(eq=False, slots=True)
 class Grant:
     """One open socket's grant. ``recording`` is the ``ActiveRecording`` a session socket follows
-    (compared by identity); ``expires_at`` an invite's expiry in Unix seconds."""
+    (compared by identity); ``expires_at`` an invite's expiry in Unix seconds; ``kind`` ``VIEWER``
+    or ``INGEST`` (an ingest socket's session is only where its invite's revocation is looked up)."""
 
     actor: str
     end_socket: End
@@ -57,6 +66,7 @@ class Grant:
     session_id: str | None = None
     recording: object | None = None
     expires_at: float | None = None
+    kind: str = VIEWER
     ended: bool = field(default=False)
 
     @property
@@ -89,9 +99,12 @@ class Grants:
         self._lock = threading.Lock()
 
     def open(self, actor: str, end_socket: End, *, session_id: str | None = None,
-             recording: object | None = None, expires_at: float | None = None) -> Grant:
+             recording: object | None = None, expires_at: float | None = None,
+             kind: str = VIEWER) -> Grant:
         """Register an open socket (call on its loop); ``close`` it when the socket ends."""
-        grant = Grant(actor, end_socket, asyncio.get_running_loop(), session_id, recording, expires_at)
+        if kind not in (VIEWER, INGEST):
+            raise ValueError(f"Grants.open: kind: expected {VIEWER!r} or {INGEST!r}, got {kind!r}")
+        grant = Grant(actor, end_socket, asyncio.get_running_loop(), session_id, recording, expires_at, kind)
         with self._lock:
             self._open.add(grant)
         return grant
@@ -105,8 +118,9 @@ class Grants:
             return [g for g in self._open if not g.ended]
 
     def end_session(self, session_id: str, reason: str) -> int:
-        """End the sockets watching ``session_id`` (it stopped, ...); how many."""
-        found = [g for g in self.snapshot() if g.session_id == session_id]
+        """End the sockets watching ``session_id`` (it stopped, ...); how many (ingest sockets
+        feeding it are left alone)."""
+        found = [g for g in self.snapshot() if g.session_id == session_id and g.kind == VIEWER]
         for g in found:
             g.end(CLOSE_ENDED, reason)
         return len(found)
@@ -142,7 +156,8 @@ class Grants:
                 out.append((g, CLOSE_REVOKED, "the invite was revoked"))
             elif g.expires_at is not None and not now < g.expires_at:
                 out.append((g, CLOSE_REVOKED, "the invite expired"))
-            elif g.session_id is not None and recordings.get(g.session_id) is not g.recording:
+            elif (g.kind == VIEWER and g.session_id is not None
+                  and recordings.get(g.session_id) is not g.recording):
                 out.append((g, CLOSE_ENDED, _session_end(store, g.session_id)))
         return out
 

@@ -27,6 +27,8 @@ docs/protocol.md "Browser camera" is the reference for clients. Per connection:
   flight gets an ``error``, frames meanwhile wait, latest wins); after ``MAX_RESTARTS`` deaths
   in one connection, or a restart that does not come back, the connection is closed with 1011
   and the reason.
+- The connection follows its grant, as an ingest connection does (``link.run_link``): a revoked
+  key or an expired or revoked invite closes it within a second, with an ``error`` and 1008.
 """
 
 from __future__ import annotations
@@ -266,7 +268,7 @@ async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, estimator
         await websocket.send_text(ready_message("camera", stream, info, table, cfg.max_camera_bytes,
                                                 cfg.ack_interval_s))
         await run_link(websocket, link, sub, stream.broadcaster, receive_loop, cfg.ack_interval_s,
-                       background=(estimate_loop,))
+                       background=(estimate_loop,), hub=hub)
     except Exception:
         log.debug("camera %s ended with an exception", stream_id, exc_info=True)
     finally:

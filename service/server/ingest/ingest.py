@@ -14,6 +14,8 @@
   rig, as the server's own camera does, and the angle frames come back on the same socket (it is
   a subscriber of its own stream). Both kinds get an ``ack`` with counters at most once per
   ``ack_interval_s`` when something changed (``link.run_link``).
+- The connection follows its grant (``link.run_link``): a revoked key or an expired or revoked
+  invite closes it within a second, with an ``error`` giving the reason and 1008.
 """
 
 from __future__ import annotations
@@ -110,7 +112,7 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
     try:
         await websocket.send_text(ready_message(setup.kind, stream, setup.info, setup.table,
                                                 cfg.max_message_bytes, cfg.ack_interval_s))
-        await run_link(websocket, link, sub, stream.broadcaster, receive_loop, cfg.ack_interval_s)
+        await run_link(websocket, link, sub, stream.broadcaster, receive_loop, cfg.ack_interval_s, hub=hub)
     except Exception:  # the client went away mid-send, or a bug: log, never take the server down
         log.debug("ingest %s ended with an exception", stream_id, exc_info=True)
     finally:

@@ -10,6 +10,12 @@ for a message over the size limit, 1013 when at capacity or too slow, 1011 when 
 A refused frame's ``error`` is never dropped by that latest-wins rule: ``reject`` queues it and
 the receive loop awaits ``delivered`` before reading the next message, so a client that sends a
 burst of bad frames is answered for every one (and is slowed to the pace at which it reads).
+
+A running connection follows its grant (``service.server.grants``, kind ``INGEST``): ``run_link``
+registers the key (a ticket carries its key's) or invite that opened it in ``Runtime.grants`` and
+unregisters it when the connection ends. A revoked key, an expired or revoked invite ends it
+within a second: an ``error`` (seq null) with the reason, then 1008. Its stream then ends as any
+closed connection's does (``IngestHub.unregister``: an invite's recording stops).
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from core.tables import Table
 from service.frames import StreamInfo
 from service.server.access import Access, websocket_access
 from service.server.broadcast import CLOSE_TRY_AGAIN, Broadcaster, Subscriber, websocket_send
+from service.server.grants import INGEST
 from service.server.ingest.hello import HelloError
 from service.server.live import LiveStream, StreamExtractor
 from service.server.protocol import PROTOCOL_VERSION, hello_message
@@ -253,9 +260,30 @@ async def receive_message(websocket: WebSocket, limit: int) -> bytes | str | tup
 
 async def run_link(websocket: WebSocket, link: Link, sub: Subscriber, broadcaster: Broadcaster,
                    receive_loop: Callable[[], Coroutine[Any, Any, Outcome]], ack_interval_s: float,
-                   background: tuple[Callable[[], Coroutine[Any, Any, None]], ...] = ()) -> None:
+                   background: tuple[Callable[[], Coroutine[Any, Any, None]], ...] = (), *,
+                   hub: IngestHub) -> None:
     """Run a connection: its receive loop, one sender for ``sub``, the acks and ``background``;
-    close as the receive loop says (1013 when the client is too slow, 1011 when a task failed)."""
+    close as the receive loop says (1013 when the client is too slow, 1011 when a task failed),
+    or with an ``error`` and 1008 when its grant ends (``hub.runtime.grants``)."""
+    rt = hub.runtime
+    revoked: asyncio.Future[tuple[int, str]] = asyncio.get_running_loop().create_future()
+
+    def end(code: int, reason: str) -> None:
+        if not revoked.done():
+            revoked.set_result((code, reason))
+
+    grant = rt.grants.open(link.access.actor, end, session_id=link.session, kind=INGEST,
+                           expires_at=await invite_expiry(rt, websocket, link.access))
+    try:
+        await _run_link(websocket, link, sub, broadcaster, receive_loop, ack_interval_s, background, revoked)
+    finally:
+        rt.grants.close(grant)
+
+
+async def _run_link(websocket: WebSocket, link: Link, sub: Subscriber, broadcaster: Broadcaster,
+                    receive_loop: Callable[[], Coroutine[Any, Any, Outcome]], ack_interval_s: float,
+                    background: tuple[Callable[[], Coroutine[Any, Any, None]], ...],
+                    revoked: asyncio.Future[tuple[int, str]]) -> None:
 
     async def acks() -> None:
         last: dict[str, Any] = {}
@@ -272,10 +300,14 @@ async def run_link(websocket: WebSocket, link: Link, sub: Subscriber, broadcaste
     receiver = asyncio.create_task(receive_loop(), name=f"receive {link.stream_id}")
     extra = [asyncio.create_task(fn(), name=f"{link.kind} {link.stream_id}") for fn in background]
     close: tuple[int, str] | None = None
+    by_grant = False
     try:
-        done, _ = await asyncio.wait({sender, receiver, *extra}, return_when=asyncio.FIRST_COMPLETED)
-        failed = [t for t in done if t is not sender and t.exception() is not None]
-        if failed:
+        waiting: set[asyncio.Future[Any]] = {sender, receiver, revoked, *extra}
+        done, _ = await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
+        failed = [t for t in done if t is not sender and t is not revoked and t.exception() is not None]
+        if revoked in done:
+            close, by_grant = revoked.result(), True
+        elif failed:
             log.error("%s %s: a task failed", link.kind, link.stream_id, exc_info=failed[0].exception())
             close = (CLOSE_SERVER_ERROR, "internal error")
         elif receiver in done:
@@ -285,9 +317,25 @@ async def run_link(websocket: WebSocket, link: Link, sub: Subscriber, broadcaste
     finally:
         for task in (receiver, acker, sender, *extra):
             await Broadcaster.cancel(task)
+    if by_grant and close is not None:
+        log.info("%s %s: closing: %s", link.kind, link.stream_id, close[1])
+        # the sender is gone: say why ourselves; a client that stopped reading is not waited on
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(websocket.send_text(error_message(None, close[1])), timeout=1.0)
     if close is not None:
         with contextlib.suppress(Exception):
-            await websocket.close(code=close[0], reason=_close_reason(close[1]))
+            reason = _close_reason(close[1])
+            await asyncio.wait_for(websocket.close(code=close[0], reason=reason), timeout=1.0)
+
+
+async def invite_expiry(rt: Runtime, websocket: WebSocket, access: Access) -> float | None:
+    """An invite's expiry (Unix seconds) for its grant; None for keys and tickets. The invite was
+    verified at the handshake: this reads its record once more (in a thread, as the viewers' do)."""
+    token = websocket.query_params.get("invite")
+    if not token or not access.actor.startswith("invite:"):
+        return None
+    found = await asyncio.to_thread(rt.store.verify_invite, token)
+    return 0.0 if found is None else found.expires_at  # gone meanwhile: ends at the next re-check
 
 
 async def receive_hello(websocket: WebSocket, cfg: IngestConfig, limit: int) -> str | None:
