@@ -1,9 +1,14 @@
 # jointangles: the web service (python -m service) in a container.
 #
 #   docker build --platform linux/amd64 -t jointangles .
-#   docker run --rm -v jointangles-data:/data jointangles keys create --role admin --name ops
+#   docker run --rm -v jointangles-data:/data jointangles keys create --data-dir /data --role admin --name ops
 #   docker run -d --name jointangles --init -p 127.0.0.1:8000:8000 -v jointangles-data:/data \
-#       --shm-size=64m -e JOINTANGLES_ALLOWED_ORIGINS=https://kiosk.example.org jointangles
+#       --shm-size=64m -e JOINTANGLES_PUBLIC_URL=https://kiosk.example.org jointangles
+#
+# JOINTANGLES_PUBLIC_URL is required (the service binds 0.0.0.0 here): the address browsers use,
+# behind the TLS proxy (deploy/nginx-jointangles.conf). Only its Host header and Origin are
+# served, besides loopback's (http://127.0.0.1:8000 through the published port, the healthcheck);
+# any other Host answers 400, so a rebound DNS name reaches nothing.
 #
 # The first command prints an admin key once (keep it). Without it, the first start on an empty
 # /data makes one and prints it in the container's log. More keys: `docker exec jointangles
@@ -21,12 +26,13 @@
 #
 # x86-64 only (the ring's seqlock relies on its store ordering), hence --platform linux/amd64.
 
-# The pages' browser libraries (MediaPipe Pose web, uPlot, msgpack) from the npm lockfile, with
-# its integrity hashes; only the installed files are copied into the image below.
+# The pages' browser libraries (MediaPipe Pose web, uPlot, msgpack, Swagger UI for /docs) from the
+# npm lockfile, with its integrity hashes; only the installed files are copied into the image
+# below. --ignore-scripts: none is needed (swagger-ui-dist's @scarf/scarf would phone home).
 FROM node:20-bookworm-slim AS web
 WORKDIR /web
 COPY service/server/ui/package.json service/server/ui/package-lock.json ./
-RUN npm ci --no-audit --no-fund --loglevel=error && touch node_modules/.installed
+RUN npm ci --ignore-scripts --no-audit --no-fund --loglevel=error && touch node_modules/.installed
 
 FROM python:3.11-slim-bookworm
 
@@ -65,7 +71,8 @@ ENV PATH=/app/.venv/bin:$PATH \
 # namespace, and only what `docker run -p` publishes is reachable from outside (publish it on the
 # host's loopback, -p 127.0.0.1:8000:8000, behind a TLS proxy: deploy/README.md). Outside
 # containers the service's default stays 127.0.0.1. --no-auth is refused on 0.0.0.0, so create an
-# API key (above); a browser page's https origin goes in JOINTANGLES_ALLOWED_ORIGINS.
+# API key (above); 0.0.0.0 also needs JOINTANGLES_PUBLIC_URL (above): the service will not start
+# without it. Other names or origins the pages are reached under go in JOINTANGLES_ALLOWED_ORIGINS.
 
 # The database and exports (a bind-mounted host directory must be writable by uid 10001).
 VOLUME ["/data"]

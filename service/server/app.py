@@ -21,7 +21,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
 from service.capture.supervisor import WorkerConfig, WorkerSupervisor
-from service.server import admin, health, metrics, pages, preview, streams, subjects, tickets
+from service.server import admin, guards, health, metrics, pages, preview, streams, subjects, tickets
 from service.server.access import KeyVerifier, TicketBook
 from service.server.broadcast import Broadcaster
 from service.server.ingest import camera, ingest
@@ -55,7 +55,7 @@ def create_app(*, settings: Settings, store: Store, source: WorkerConfig,
         finally:
             await _stop(runtime)
 
-    app = FastAPI(title="jointangles", version="0.1.0", lifespan=lifespan,
+    app = FastAPI(title="jointangles", version="0.1.0", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Clinical joint angles from one live camera (see docs/protocol.md).")
     app.state.runtime = runtime
     app.state.metrics = metrics.metrics_registry(runtime)
@@ -63,7 +63,8 @@ def create_app(*, settings: Settings, store: Store, source: WorkerConfig,
     for module in (health, metrics, streams, tickets, preview, session_routes, subjects, session_imports,
                    admin, pages, ingest, camera):
         app.include_router(module.router)
-    pages.serve_files(app)
+    pages.serve_files(app)  # /docs is pages' (Swagger UI from /vendor/, with a CSP); no ReDoc
+    guards.install(app, settings)  # Host allow-list; without keys, no cross-site state changes
     app.state.ingest = hub = IngestHub(runtime)
     hub.on_register = lambda link, stream: invite_stream_started(runtime, store, link.session, stream)
     hub.on_unregister = lambda link, stream: invite_stream_ended(runtime, store, link.session)

@@ -7,7 +7,9 @@ Everything a page loads comes from this app (the kiosk may be offline; nothing f
 - ``/vendor/<name>/...``: the built files of the npm packages in ``service/server/ui/package.json``
   (installed by ``scripts/setup`` with ``npm ci`` into ``service/server/ui/node_modules``, never
   committed). ``VENDORED`` names the folder served for each; nothing else of node_modules is.
-- ``GET /api/whoami``: the caller's role, so a page knows whether to ask for a key.
+- ``GET /api/whoami``: the caller's role, so a page knows whether to ask for a key;
+- ``/docs``: Swagger UI from the app's own copy (``swagger-ui-dist``, vendored like the others),
+  under the pages' policy plus the hash of its one inline script (ReDoc and the CDN copy are off).
 
 ``router`` holds the routes; ``serve_files(app)`` adds what a router cannot carry: the static
 mounts and the middleware that sets the security headers on everything but the API.
@@ -18,12 +20,16 @@ A Content-Security-Policy of ``'self'`` only keeps a page from loading anything 
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import mimetypes
+import re
 from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, FastAPI, HTTPException, Request, Response
-from fastapi.responses import FileResponse, RedirectResponse
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from service.server.access import Access, requires
@@ -38,6 +44,7 @@ VENDORED: dict[str, tuple[str, str, str]] = {
     "mediapipe-pose": ("@mediapipe/pose", "", "README.md"),  # Apache-2.0 (package.json "license")
     "uplot": ("uplot", "dist", "LICENSE"),  # MIT
     "msgpack": ("@msgpack/msgpack", "dist.esm", "LICENSE"),  # ISC
+    "swagger-ui-dist": ("swagger-ui-dist", "", "LICENSE"),  # Apache-2.0; /docs
 }
 
 # The WASM needs 'wasm-unsafe-eval'; MediaPipe's Emscripten loader also evaluates code it fetched
@@ -72,6 +79,25 @@ def index() -> FileResponse:
     return FileResponse(WEB / "pages" / "index.html")
 
 
+@router.get("/docs", include_in_schema=False)
+def docs(request: Request) -> HTMLResponse:
+    """Swagger UI for the OpenAPI schema, every file of it from /vendor/swagger-ui-dist/."""
+    if "swagger-ui-dist" in vendor_missing():
+        raise HTTPException(503, "the browser library swagger-ui-dist is not installed; run scripts/setup "
+                                 "(it runs npm ci in service/server/ui)")
+    base = "/vendor/swagger-ui-dist"
+    page = get_swagger_ui_html(
+        openapi_url=request.app.openapi_url, title=f"{request.app.title} API",
+        swagger_js_url=f"{base}/swagger-ui-bundle.js", swagger_css_url=f"{base}/swagger-ui.css",
+        swagger_favicon_url=f"{base}/favicon-32x32.png",
+        swagger_ui_parameters={"validatorUrl": None})  # no badge fetched from validator.swagger.io
+    html = bytes(page.body).decode()
+    hashes = " ".join(f"'sha256-{base64.b64encode(hashlib.sha256(m.encode()).digest()).decode()}'"
+                      for m in re.findall(r"<script>(.*?)</script>", html, flags=re.S))
+    policy = CSP.replace("script-src 'self'", f"script-src 'self' {hashes}", 1)
+    return HTMLResponse(html, headers={"Content-Security-Policy": policy, "Cache-Control": "no-cache"})
+
+
 @router.get("/api/whoami", tags=["auth"])
 def whoami(rt: RuntimeDep, access: Annotated[Access, requires("write_sessions")]) -> dict[str, Any]:
     """The caller's role (a page asks for a key when this answers 401)."""
@@ -86,7 +112,7 @@ def serve_files(app: FastAPI) -> None:
     async def security_headers(request: Request, call_next: Any) -> Response:
         response: Response = await call_next(request)
         path = request.url.path
-        if not path.startswith(("/api/", "/ws/", "/metrics", "/health", "/docs", "/openapi", "/redoc")):
+        if not path.startswith(("/api/", "/ws/", "/metrics", "/health", "/openapi")):  # /docs: its own CSP
             for k, v in _HEADERS.items():
                 response.headers.setdefault(k, v)
         return response

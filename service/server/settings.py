@@ -13,12 +13,15 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from core.filters import FilterSpec
 
-__all__ = ["Settings", "SettingsError", "add_arguments", "settings_from"]
+__all__ = ["LOOPBACK_HOSTS", "Settings", "SettingsError", "add_arguments", "settings_from"]
 
 ENV_PREFIX = "JOINTANGLES_"
+#: Host names (as a Host header carries them, IPv6 in brackets) that always reach the service.
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
 
 
 class SettingsError(ValueError):
@@ -39,6 +42,7 @@ class Settings:
     data_dir: Path = Path("data")
     no_auth: bool = False
     allowed_origins: tuple[str, ...] = ()
+    public_url: str | None = None  # e.g. https://clinic.example: required beyond loopback
     max_camera_streams: int = 1
     max_camera_pixels: int = 1920 * 1080  # a browser camera's JPEG, width x height, either way
     instance: str = "default"  # names the shared-memory ring
@@ -52,6 +56,16 @@ class Settings:
         if self.no_auth and not _is_loopback(self.host):
             raise SettingsError(f"no_auth: refused with host {self.host!r}; development mode without "
                                 "keys only binds loopback (127.0.0.1 or ::1)")
+        if not self.public_url:  # JOINTANGLES_PUBLIC_URL= (empty) is no public URL
+            object.__setattr__(self, "public_url", None)
+        if self.public_url is not None:
+            object.__setattr__(self, "public_url", _origin("public_url", self.public_url))
+        elif not _is_loopback(self.host):
+            raise SettingsError(f"public_url: required with host {self.host!r} (beyond loopback): the "
+                                "address browsers use, e.g. --public-url https://clinic.example "
+                                "(JOINTANGLES_PUBLIC_URL); only its Host header and Origin are served")
+        object.__setattr__(self, "allowed_origins",
+                           tuple(_origin("allowed_origins", o) for o in self.allowed_origins))
         if self.max_camera_streams < 0:
             raise SettingsError(f"max_camera_streams: expected >= 0, got {self.max_camera_streams}")
         if self.max_camera_pixels < 1:
@@ -70,15 +84,55 @@ class Settings:
 
     @property
     def origins(self) -> tuple[str, ...]:
-        """Origins allowed on WebSockets: the configured ones plus the service's own."""
-        own = {f"http://{self.host}:{self.port}", f"http://localhost:{self.port}",
-               f"http://127.0.0.1:{self.port}"}
+        """Browser Origins allowed (WebSockets; without keys, state-changing requests): the public
+        URL's, loopback's on the service's port and ``allowed_origins``."""
+        own = {f"http://{host}:{self.port}" for host in self._loopback_hosts()}
+        if self.public_url is not None:
+            own.add(self.public_url)
         return tuple(sorted(own | set(self.allowed_origins)))
+
+    @property
+    def allowed_hosts(self) -> tuple[str, ...]:
+        """Host header names served (any port; DNS rebinding sends a foreign one): loopback's,
+        the public URL's and those of ``allowed_origins``."""
+        hosts = set(self._loopback_hosts())
+        for origin in (self.public_url, *self.allowed_origins):
+            if origin is not None:
+                hosts.add(_host_of(origin))
+        return tuple(sorted(hosts))
+
+    def _loopback_hosts(self) -> tuple[str, ...]:
+        own = f"[{self.host}]" if ":" in self.host else self.host
+        return LOOPBACK_HOSTS + ((own,) if _is_loopback(self.host) and own not in LOOPBACK_HOSTS else ())
 
     def describe(self) -> str:
         d = asdict(self)
         d.pop("extra")
         return "\n".join(f"{k} = {v}" for k, v in d.items())
+
+
+def _origin(name: str, url: str) -> str:
+    """``url`` as a browser's Origin (``scheme://host[:port]``, lower case, default port left out)."""
+    parts = urlsplit(url.strip())
+    try:
+        port = parts.port
+    except ValueError:
+        port = -1
+    if (parts.scheme not in ("http", "https") or not parts.hostname or parts.username is not None
+            or parts.password is not None or parts.path not in ("", "/") or parts.query or parts.fragment
+            or port == -1):
+        shown = "a URL with credentials" if "@" in parts.netloc else repr(url)  # never echo a password
+        raise SettingsError(f"{name}: expected an origin like https://clinic.example[:port] (http or "
+                            f"https, a host, no path, query or credentials), got {shown}")
+    host = f"[{parts.hostname}]" if ":" in parts.hostname else parts.hostname
+    default = 443 if parts.scheme == "https" else 80
+    return f"{parts.scheme}://{host}" + (f":{port}" if port is not None and port != default else "")
+
+
+def _host_of(origin: str) -> str:
+    """The Host header name of an origin made by ``_origin`` (IPv6 stays in brackets)."""
+    netloc = origin.split("://", 1)[1]
+    return netloc[: netloc.index("]") + 1] if netloc.startswith("[") else netloc.split(":")[0]
 
 
 def _is_loopback(host: str) -> bool:
@@ -92,7 +146,7 @@ def _is_loopback(host: str) -> bool:
 
 _FIELDS: dict[str, type] = {
     "host": str, "port": int, "source": str, "estimator": str, "table": str, "filter": str,
-    "cutoff_hz": float, "data_dir": Path, "no_auth": bool, "allowed_origins": tuple,
+    "cutoff_hz": float, "data_dir": Path, "no_auth": bool, "allowed_origins": tuple, "public_url": str,
     "max_camera_streams": int, "max_camera_pixels": int, "instance": str, "log_level": str, "preview": bool,
 }
 
@@ -110,7 +164,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", type=Path, help="database and exports (default ./data)")
     p.add_argument("--no-auth", action="store_true", default=None,
                    help="development only: no API keys; refused unless bound to loopback")
-    p.add_argument("--allowed-origins", help="comma-separated extra Origins allowed on WebSockets")
+    p.add_argument("--public-url", help="the address browsers use (e.g. https://clinic.example): its Host "
+                                        "and Origin are served besides loopback's; required beyond loopback")
+    p.add_argument("--allowed-origins", help="comma-separated extra Origins (and their Host names) allowed, "
+                                             "besides the public URL's and loopback's")
     p.add_argument("--max-camera-streams", type=int, help="browser-camera streams admitted at once")
     p.add_argument("--max-camera-pixels", type=int, help="largest browser-camera JPEG, width x height, "
                                                           "read from its header (default 2073600: 1920x1080)")

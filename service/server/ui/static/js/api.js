@@ -48,7 +48,9 @@ export class Api {
   }
 
   headers(extra = {}) {
-    const h = { ...extra };
+    // A custom header: another site cannot send it without a CORS preflight (never granted), so
+    // without keys (--no-auth) the server takes it as "from our own pages" (service/server/guards.py).
+    const h = { "X-Jointangles-Client": "pages", ...extra };
     if (this.key) h.Authorization = `Bearer ${this.key}`;
     return h;
   }
