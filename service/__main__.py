@@ -36,7 +36,7 @@ from core.tables import SchemaError
 from service.assets import DEMO_CLIP
 from service.capture.estimators import DEFAULT_ESTIMATOR, EstimatorError, create_estimator
 from service.logs import install_redaction, redact_text
-from service.server.settings import Settings, SettingsError, add_arguments, settings_from
+from service.server.settings import ENV_PREFIX, Settings, SettingsError, add_arguments, settings_from
 from service.source_spec import is_live
 
 COMMANDS = ("serve", "keys", "run", "process")
@@ -221,7 +221,9 @@ def _listen(host: str, port: int) -> socket.socket:
 def _keys(args: argparse.Namespace) -> None:
     from service.store import Role, SqliteStore
 
-    data_dir = args.data_dir or settings_from(None).data_dir
+    # only the data directory: the other settings (a container's host 0.0.0.0 without a public
+    # URL, say) are the server's business, not the key command's
+    data_dir = args.data_dir or Path(os.environ.get(f"{ENV_PREFIX}DATA_DIR", str(Settings().data_dir)))
     store = SqliteStore(data_dir)
     try:
         if args.action == "create":

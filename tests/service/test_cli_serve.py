@@ -66,3 +66,13 @@ def test_the_console_refuses_a_push_source_nothing_feeds(capsys: pytest.CaptureF
     with pytest.raises(SystemExit) as exit_:
         main(["run", "--source", "push"])
     assert exit_.value.code == 2 and "/ws/camera" in capsys.readouterr().err
+
+
+def test_the_keys_command_needs_only_the_data_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """A container sets host 0.0.0.0 with no public URL: the server refuses that, the key command must not."""
+    monkeypatch.setenv("JOINTANGLES_HOST", "0.0.0.0")
+    monkeypatch.setenv("JOINTANGLES_DATA_DIR", str(tmp_path))
+    assert main(["keys", "create", "--role", "admin", "--name", "ops"]) == 0
+    assert "jak_" in capsys.readouterr().out
+    assert SqliteStore(tmp_path).list_api_keys()[0].name == "ops"
