@@ -31,14 +31,6 @@ RULE = "expected 1-64 characters of A-Z a-z 0-9 . _ -"
 
 
 @pytest.fixture
-def store(tmp_path: Path) -> Iterator[SqliteStore]:
-    """A real SQLite store in the test's own folder."""
-    s = SqliteStore(tmp_path / "data")
-    yield s
-    s.close()
-
-
-@pytest.fixture
 def served(store: SqliteStore) -> Iterator[httpx.Client]:
     """The app on a replay of the squat example, behind an admin key."""
     _, key = store.create_api_key(name="admin", role=Role.ADMIN)

@@ -12,45 +12,20 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
-import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
-from service.capture.supervisor import WorkerConfig
-from service.server.app import create_app
-from service.server.settings import Settings
 from service.store import InviteScope, Role, SqliteStore
 from tests.service.ingest_clients import landmark_frame, rot_frame, soma_hello
-from tests.service.serving import CONSENT, instance, running, wait_for, wait_ready
+from tests.service.serving import CONSENT, bearer, wait_for
 from tests.service.stick_figures import stick_figure
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUAT = ROOT / "examples" / "squat_soma.npz"
 WITHIN_S = 1.0  # the property: an open socket is closed within a second of losing its grant
-
-
-def bearer(key: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {key}"}
-
-
-@pytest.fixture
-def store(tmp_path: Path) -> Iterator[SqliteStore]:
-    s = SqliteStore(tmp_path / "data")
-    yield s
-    s.close()
-
-
-@pytest.fixture
-def server(store: SqliteStore) -> Iterator[tuple[str, httpx.Client]]:
-    source = WorkerConfig(source=f"replay:{SQUAT}", table="soma_gemx", replay_speed=2.0, loop=True)
-    app = create_app(settings=Settings(instance=instance()), store=store, source=source)
-    with running(app) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
-        wait_ready(http)
-        yield addr, http
 
 
 def ready(ws: ClientConnection, hello: dict[str, object]) -> None:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -19,33 +18,13 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from service.__main__ import main
-from service.capture.supervisor import WorkerConfig
-from service.server.app import create_app
-from service.server.settings import Settings
 from service.store import InviteScope, NotFoundError, Role, SqliteStore
 from tests.security.test_socket_grants import bearer, closed_after, recording
-from tests.service.serving import CONSENT, instance, running, wait_ready
+from tests.service.serving import CONSENT
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUAT = ROOT / "examples" / "squat_soma.npz"
 WITHIN_S = 1.0  # a revoked key's or invite's open socket is closed within a second
-
-
-@pytest.fixture
-def store(tmp_path: Path) -> Iterator[SqliteStore]:
-    """A real SQLite store in the test's own folder (tests/service/conftest.py's pattern)."""
-    s = SqliteStore(tmp_path / "data")
-    yield s
-    s.close()
-
-
-@pytest.fixture
-def server(store: SqliteStore) -> Iterator[tuple[str, httpx.Client]]:
-    source = WorkerConfig(source=f"replay:{SQUAT}", table="soma_gemx", replay_speed=2.0, loop=True)
-    app = create_app(settings=Settings(instance=instance()), store=store, source=source)
-    with running(app) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
-        wait_ready(http)
-        yield addr, http
 
 
 @pytest.fixture

@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
@@ -33,7 +32,7 @@ from service.server.keycache import KeyGate
 from service.server.runtime import Runtime, StoreKeys
 from service.server.settings import Settings
 from service.store import Role, SqliteStore
-from tests.service.serving import instance, running, wait_for, wait_ready
+from tests.service.serving import bearer, instance, running, wait_for, wait_ready
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUAT = ROOT / "examples" / "squat_soma.npz"
@@ -43,14 +42,6 @@ FLOOD_S = 1.0
 #: CI machines vary)
 MAX_GAP_S = 0.3
 ATTACKER, OTHER = "127.0.0.2", "127.0.0.3"  # loopback source addresses (Linux routes all of 127/8)
-
-
-@pytest.fixture
-def store(tmp_path: Path) -> Iterator[SqliteStore]:
-    """A real SQLite store in the test's own folder (tests/service/conftest.py's pattern)."""
-    s = SqliteStore(tmp_path / "data")
-    yield s
-    s.close()
 
 
 class CountingKeys(StoreKeys):
@@ -71,10 +62,6 @@ def wrong_secret(key: str) -> str:
     """The same key id with another secret of the same length."""
     prefix, ident, secret = key.split("_", 2)
     return f"{prefix}_{ident}_{'A' * len(secret) if secret[0] != 'A' else 'B' * len(secret)}"
-
-
-def bearer(key: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {key}"}
 
 
 @contextmanager

@@ -24,15 +24,11 @@ from service.capture.supervisor import WorkerConfig
 from service.server.app import create_app
 from service.server.settings import Settings
 from service.store import Role, SqliteStore
-from tests.service.serving import CONSENT, instance, running, wait_ready
+from tests.service.serving import CONSENT, bearer, instance, running, wait_ready
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUAT = ROOT / "examples" / "squat_soma.npz"
 REC = load_recording(SQUAT)
-
-
-def bearer(key: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {key}"}
 
 
 def squat_hello(stream: str) -> dict[str, Any]:
@@ -53,26 +49,9 @@ def ingesting(addr: str, key: str, stream: str) -> Iterator[ClientConnection]:
 
 
 @pytest.fixture
-def store(tmp_path: Path) -> Iterator[SqliteStore]:
-    """A real SQLite store in the test's own folder (tests/service/conftest.py's pattern)."""
-    s = SqliteStore(tmp_path / "data")
-    yield s
-    s.close()
-
-
-@pytest.fixture
 def keys(store: SqliteStore) -> dict[str, str]:
     return {name: store.create_api_key(name=name, role=role)[1] for name, role in (
         ("kiosk A", Role.DEVICE), ("kiosk B", Role.DEVICE), ("Dr A", Role.CLINICIAN))}
-
-
-@pytest.fixture
-def server(store: SqliteStore) -> Iterator[tuple[str, httpx.Client]]:
-    source = WorkerConfig(source=f"replay:{SQUAT}", table="soma_gemx", replay_speed=2.0, loop=True)
-    app = create_app(settings=Settings(instance=instance()), store=store, source=source)
-    with running(app) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
-        wait_ready(http)
-        yield addr, http
 
 
 def create(http: httpx.Client, key: str, stream: str = "live") -> httpx.Response:

@@ -11,45 +11,19 @@ import json
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
-import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
-from service.capture.supervisor import WorkerConfig
 from service.server.access import Access, TicketBook
-from service.server.app import create_app
-from service.server.settings import Settings
 from service.store import Role, SqliteStore
-from tests.service.serving import CONSENT, instance, running, wait_ready
+from tests.service.serving import CONSENT, bearer
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUAT = ROOT / "examples" / "squat_soma.npz"
 WITHIN_S = 1.0  # the property: an open socket is closed within a second of losing its grant
-
-
-def bearer(key: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {key}"}
-
-
-@pytest.fixture
-def store(tmp_path: Path) -> Iterator[SqliteStore]:
-    """A real SQLite store in the test's own folder (tests/service/conftest.py's pattern)."""
-    s = SqliteStore(tmp_path / "data")
-    yield s
-    s.close()
-
-
-@pytest.fixture
-def server(store: SqliteStore) -> Iterator[tuple[str, httpx.Client]]:
-    source = WorkerConfig(source=f"replay:{SQUAT}", table="soma_gemx", replay_speed=2.0, loop=True)
-    app = create_app(settings=Settings(instance=instance()), store=store, source=source)
-    with running(app) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
-        wait_ready(http)
-        yield addr, http
 
 
 def recording(http: httpx.Client, key: str) -> str:

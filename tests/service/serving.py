@@ -20,6 +20,11 @@ CONSENT = {"given": True, "by": "physio A", "text": "verbal consent, form 3b"}
 _count = itertools.count()
 
 
+def bearer(key: str) -> dict[str, str]:
+    """The header that carries an API key."""
+    return {"Authorization": f"Bearer {key}"}
+
+
 def instance() -> str:
     """An instance name unique to this test process (shared-memory names derive from it)."""
     return f"x{os.getpid()}-{next(_count)}"
