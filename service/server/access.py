@@ -3,8 +3,10 @@
 - REST callers send ``Authorization: Bearer <key>`` (or ``X-API-Key: <key>``). Keys are verified
   by the store (hashed at rest) and carry one role; roles are ordered only where the brief says
   so: ``admin`` may do everything, ``clinician`` reads sessions and streams, ``device`` ingests,
-  runs the camera and starts/stops sessions. A device may also read the sessions it created
-  itself (``service.server.sessions.rules.may_read_session``), so that a kiosk can show what it recorded.
+  runs the camera and starts/stops sessions. A clinician may also ingest, but only a *preview*
+  (``PREVIEW_ROLES``): their own webcam's landmarks, which nobody can record. A device may also
+  read the sessions it created itself (``service.server.sessions.rules.may_read_session``), so
+  that a kiosk can show what it recorded.
 - Browsers cannot set headers on a WebSocket: they get a short-lived single-use *ticket* from
   ``POST /api/tickets`` (authenticated) and open ``/ws/...?ticket=...``. A ticket is bound to
   one path and the caller's role and expires after ``TICKET_TTL_S``.
@@ -39,9 +41,9 @@ from service.server.keycache import key_id_of
 from service.server.runtime import Runtime, RuntimeDep
 from service.store import InviteScope
 
-__all__ = ["ROLES", "Access", "KeyDep", "KeyVerifier", "Role", "TicketBook", "allowed", "client_address",
-           "connection_key", "header_access", "header_key", "key_access", "key_id", "origin_allowed",
-           "requires", "resolve_access", "websocket_access"]
+__all__ = ["PREVIEW_ROLES", "ROLES", "Access", "KeyDep", "KeyVerifier", "Role", "TicketBook", "allowed",
+           "client_address", "connection_key", "header_access", "header_key", "key_access", "key_id",
+           "origin_allowed", "requires", "resolve_access", "websocket_access"]
 
 Role = Literal["device", "clinician", "admin"]
 ROLES: tuple[Role, ...] = ("device", "clinician", "admin")
@@ -52,11 +54,16 @@ PERMISSIONS: dict[str, frozenset[Role]] = {
     "read_streams": frozenset({"clinician", "admin"}),
     "read_sessions": frozenset({"clinician", "admin"}),
     "write_sessions": frozenset({"device", "clinician", "admin"}),  # create, start, stop
-    "ingest": frozenset({"device", "admin"}),
+    "ingest": frozenset({"device", "clinician", "admin"}),  # a clinician's: a preview (PREVIEW_ROLES)
     "camera": frozenset({"device", "admin"}),
     "delete": frozenset({"admin"}),
     "admin": frozenset({"admin"}),
 }
+
+#: Roles whose ``/ws/ingest`` streams are previews: a clinician trying their own webcam sees their
+#: angles come back, but nobody can record the stream and only its opener may watch it
+#: (``service.server.sessions.rules.preview_refusal``, ``may_watch_stream``).
+PREVIEW_ROLES: frozenset[Role] = frozenset({"clinician"})
 
 
 def allowed(role: Role | None, action: str) -> bool:

@@ -5,7 +5,8 @@ A viewer is one ``Subscriber`` of its stream's broadcaster: it is greeted with t
 hello, then sent each frame (latest wins); it is closed with 1013 when too slow, with 1001
 and the reason when the stream ends, and after an ``end`` message when its grant ends
 (``service.server.grants``: 1000 when its session stopped, 1008 when its key or invite was
-revoked or expired).
+revoked or expired). A clinician's preview ingest stream (``sessions.rules.may_watch_stream``) is
+listed and served only to the key that opened it; anyone else is answered as for a missing stream.
 """
 
 from __future__ import annotations
@@ -19,22 +20,38 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from service.server.access import Access, requires, websocket_access
 from service.server.broadcast import CLOSE_TRY_AGAIN, Broadcaster, websocket_send
+from service.server.ingest.link import HubDep, IngestHub, get_hub
 from service.server.live import LiveStream
 from service.server.protocol import Format
 from service.server.runtime import LIVE_STREAM, Runtime, RuntimeDep
-from service.server.sessions.rules import may_watch_session
+from service.server.sessions.rules import is_preview, may_watch_session, may_watch_stream
 
 __all__ = ["router"]
 
 router = APIRouter(tags=["streams"])
 
 
+def _ingester(hub: IngestHub, stream_id: str) -> Access | None:
+    """The access of the connection ingesting ``stream_id`` (None: none, e.g. ``live``)."""
+    link = hub.links.get(stream_id)
+    return None if link is None else link.access
+
+
 @router.get("/api/streams")
-def streams(rt: RuntimeDep, _: Annotated[Access, requires("read_streams")]) -> list[dict[str, Any]]:
-    """What is live: id, frames so far, clients, rate, the hello of each."""
-    return [{"id": sid, "frames": s.frames_in, "clients": len(s.broadcaster.subscribers),
-             "rate_hz": s.nominal_rate_hz, "ready": s.hello is not None}
-            for sid, s in rt.streams.items()]
+def streams(rt: RuntimeDep, hub: HubDep,
+            access: Annotated[Access, requires("read_streams")]) -> list[dict[str, Any]]:
+    """What is live: id, frames so far, clients, rate, the hello of each; ``preview`` and
+    ``recordable`` (a clinician's preview is listed only for that clinician, and never recordable)."""
+    shown = []
+    for sid, s in list(rt.streams.items()):
+        owner = _ingester(hub, sid)
+        if not may_watch_stream(access, owner):
+            continue
+        preview = is_preview(owner)
+        shown.append({"id": sid, "frames": s.frames_in, "clients": len(s.broadcaster.subscribers),
+                      "rate_hz": s.nominal_rate_hz, "ready": s.hello is not None,
+                      "preview": preview, "recordable": not preview})
+    return shown
 
 
 @router.websocket("/ws/live")
@@ -78,6 +95,8 @@ async def _serve_stream(rt: Runtime, websocket: WebSocket, stream_id: str | None
     else:
         stream = rt.streams.get(stream_id or "")
         missing = f"no live stream {stream_id!r}"
+        if not may_watch_stream(access, _ingester(get_hub(websocket), stream_id or "")):
+            stream = None  # another's preview: answered as a missing stream
     if stream is None:
         await websocket.close(code=1008, reason=missing)
         return

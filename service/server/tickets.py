@@ -33,7 +33,8 @@ def ticket(body: TicketRequest, rt: RuntimeDep,
     """A single-use ticket for one WebSocket path (browsers cannot send headers there); the
     caller's role must be allowed on that path (watching: clinician/admin, and a session's
     own device for ``/ws/sessions/{id}``: another's session answers 404, as a missing one;
-    ingest, camera: device/admin)."""
+    ingest: device/admin, and a clinician for a preview of their own webcam (``access.PREVIEW_ROLES``);
+    camera: device/admin)."""
     action = {"/ws/ingest": "ingest", "/ws/camera": "camera"}.get(body.path, "read_streams")
     watched = watched_session(body.path)
     if not allowed(access.role, action):

@@ -361,14 +361,15 @@ def _camera(addr: str, ws: ClientConnection, ready: dict[str, Any], jpegs: list[
 
 
 def test_ingest_and_camera_need_a_device_or_admin_key(tmp_path: Path) -> None:
+    """A clinician may open /ws/ingest only for a preview (tests/security/test_preview_stream.py)."""
     app, store = make_app(tmp_path)
     with running(app) as addr:
         for path in ("/ws/ingest", "/ws/camera"):
             with pytest.raises(InvalidStatus) as refused:
                 connect(f"ws://{addr}{path}").close()
             assert refused.value.response.status_code == 403
-            with pytest.raises(InvalidStatus):  # a clinician watches; it does not feed streams
-                connect(f"ws://{addr}{path}", additional_headers={"X-API-Key": "clin-key"}).close()
+        with pytest.raises(InvalidStatus):  # a clinician watches; it does not feed the camera
+            connect(f"ws://{addr}/ws/camera", additional_headers={"X-API-Key": "clin-key"}).close()
         with connect(f"ws://{addr}/ws/ingest", additional_headers={"X-API-Key": "dev-key"}) as ws:
             ws.send(json.dumps(soma_hello()))
             assert json.loads(ws.recv(timeout=10))["type"] == "ready"

@@ -32,7 +32,13 @@ from service.server.sessions.models import (
     session_out,
 )
 from service.server.sessions.recording import attach, detach, stream_provenance, summarise_session
-from service.server.sessions.rules import CREATED_BY, may_create_on, may_read_session, may_record_on
+from service.server.sessions.rules import (
+    CREATED_BY,
+    may_create_on,
+    may_read_session,
+    may_record_on,
+    preview_refusal,
+)
 from service.store import (
     InviteScope,
     NotFoundError,
@@ -66,6 +72,12 @@ def _readable(store: Store, session_id: str, access: Access) -> Session:
     raise HTTPException(404, f"no session {session_id!r}")
 
 
+def _ingester(hub: IngestHub, stream_id: str) -> Access | None:
+    """The access of the connection ingesting ``stream_id``, None for none (``live``)."""
+    link = hub.links.get(stream_id)
+    return None if link is None else link.access
+
+
 def _owner(hub: IngestHub, stream_id: str) -> str | None:
     """The actor ingesting ``stream_id`` (its ingest or camera link), None for none (``live``)."""
     link = hub.links.get(stream_id)
@@ -80,6 +92,9 @@ def create(body: SessionCreate, rt: RuntimeDep, hub: HubDep,
     if not body.consent.given:
         raise HTTPException(422, "consent.given must be true to record a session")
     stream = rt.streams.get(body.stream)
+    refusal = None if stream is None else preview_refusal(body.stream, _ingester(hub, body.stream))
+    if refusal is not None:  # for every role: nobody records a preview
+        raise HTTPException(409, refusal)
     if stream is None or not may_create_on(access, body.stream, _owner(hub, body.stream)):
         raise HTTPException(404, f"no live stream {body.stream!r}")
     prov = stream_provenance(rt, stream, {CREATED_BY: access.actor})
@@ -100,6 +115,9 @@ def start(session_id: str, rt: RuntimeDep, hub: HubDep,
     if not may_record_on(access, session, _owner(hub, stream_id)):
         raise HTTPException(404, f"no session {session_id!r}")
     stream = rt.streams.get(stream_id)
+    refusal = None if stream is None else preview_refusal(stream_id, _ingester(hub, stream_id))
+    if refusal is not None:  # the stream's name was freed and taken by a preview
+        raise HTTPException(409, refusal)
     if stream is None or stream.extractor.info is None:
         raise HTTPException(409, "the session's stream has no frames yet; try again shortly")
     if session_id in rt.recordings:

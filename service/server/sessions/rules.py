@@ -10,6 +10,10 @@
   nothing about other sessions' ids.
 - An invite (``Access.session_id`` set) only watches or feeds its own session; it never creates or
   owns one, and nor does a key without a readable id (``key:unknown``).
+- A *preview* stream (an ingest opened by a role in ``access.PREVIEW_ROLES``: a clinician trying
+  their own webcam) is never recorded: creating or starting a session on it is refused for every
+  role (``preview_refusal``: 409 with the reason), and only the key that opened it may see it in
+  ``/api/streams`` or watch it (``may_watch_stream``), as it sees its own socket's frames.
 
 Routes and sockets use these functions and nothing else; ``owner`` arguments are the ``actor`` of
 the access that ingests a stream (``None``: no ingest connection, e.g. ``live``).
@@ -17,12 +21,12 @@ the access that ingests a stream (``None``: no ingest connection, e.g. ``live``)
 
 from __future__ import annotations
 
-from service.server.access import Access, allowed
+from service.server.access import PREVIEW_ROLES, Access, allowed
 from service.server.runtime import LIVE_STREAM
 from service.store import NotFoundError, Session, Store
 
-__all__ = ["CREATED_BY", "may_create_on", "may_read_session", "may_record_on", "may_watch_session",
-           "watched_session"]
+__all__ = ["CREATED_BY", "is_preview", "may_create_on", "may_read_session", "may_record_on",
+           "may_watch_session", "may_watch_stream", "preview_refusal", "watched_session"]
 
 #: The provenance key naming who created a session: the creator's ``Access.actor`` (``key:<id>``).
 CREATED_BY = "created_by"
@@ -88,3 +92,23 @@ def may_watch_session(store: Store, access: Access, session_id: str) -> bool:
     except NotFoundError:
         return False
     return may_read_session(access, session, action="read_streams")
+
+
+def is_preview(owner: Access | None) -> bool:
+    """Whether a stream ingested by ``owner`` (None: no ingest connection) is a preview."""
+    return owner is not None and owner.session_id is None and owner.role in PREVIEW_ROLES
+
+
+def preview_refusal(stream_id: str, owner: Access | None) -> str | None:
+    """Why no session may be created or started on ``stream_id`` (ingested by ``owner``): it is a
+    preview; None when it may be recorded (as far as this rule goes)."""
+    if not is_preview(owner):
+        return None
+    return (f"stream {stream_id!r} is a clinician's preview (their own webcam); a preview is never "
+            "recorded: record a patient's invite link or a device's stream instead")
+
+
+def may_watch_stream(access: Access, owner: Access | None) -> bool:
+    """Whether ``access`` may list or watch a live stream ingested by ``owner``, on top of its
+    role's ``read_streams``: a preview only by the key that opened it."""
+    return not is_preview(owner) or (owner is not None and owner.actor == access.actor)
