@@ -309,6 +309,7 @@ function attach(s) {
     pill.textContent = { live: "Live", stalled: "Stalled", reconnecting: "Reconnecting", connecting: "Connecting",
       refused: "Refused", ended: "Ended" }[e.detail.state] || e.detail.state;
     if (e.detail.state !== "live" && chart && state.latest) chart.gap(state.latest.t + 1e-3);
+    if (s.refusal && sender) sender.stop(); // refused or over: nothing more to send (never retried)
   });
   s.addEventListener("message", (e) => {
     const msg = e.detail.msg;
@@ -371,7 +372,10 @@ async function startWebcam(kind) {
   }
   const path = kind === "webcam" ? "/ws/ingest" : "/ws/camera";
   state.diag.path = kind === "webcam" ? "webcam, pose in this browser (landmarks sent)" : "webcam, JPEG to the server";
-  if (kind === "webcam") $("camera-note").textContent = "Your video stays on this device; only body landmarks are sent.";
+  if (kind === "webcam") {
+    $("camera-note").textContent = "Your video stays on this device; only body landmarks are sent."
+      + (state.role === "clinician" ? " This is your preview: only you see it, and it is never recorded." : "");
+  }
   else if (!$("camera-note").textContent.includes("cannot")) {
     $("camera-note").textContent = "Camera frames are sent to the server for analysis (not stored).";
   }
@@ -477,6 +481,7 @@ async function main() {
   updateUrl();
   if (!invite) {
     const who = await signIn(api, $("key-dialog"));
+    state.role = who.role; // a clinician's own webcam is a preview (never recorded)
     if (who.role === "clinician" || who.role === "admin") inviteDialog();
   }
   requestAnimationFrame(render);

@@ -9,6 +9,13 @@
 //                      | "refused"; text says it in words for the screen.
 // `url` is an async function giving a fresh ws:// URL each time (tickets are single use);
 // `onOpen(ws)` may send a client hello (ingest / camera sockets).
+//
+// Reconnection follows docs/protocol.md "Close codes and refusals": only 1001 (the stream ended:
+// it may come back), 1006 and other network losses, 1011 (a server fault, after a pause) and 1013
+// (try again) are retried. 1000 (the session is over), 1008 (a refused hello, a revoked key, an
+// expired or revoked invite, a link taken over by another device) and 1009, and a ticket refused
+// with 401/403/404, are shown ONCE, with what to do, and never retried: `refusal` then holds
+// {code, reason, text} and the state stays "ended" or "refused".
 
 import { Decoder } from "/vendor/msgpack/index.mjs";
 
@@ -25,6 +32,59 @@ export function decodeFrame(data) {
   if (obj.kp instanceof Uint8Array) obj.kp = new Float32Array(obj.kp.slice().buffer);
   else if (Array.isArray(obj.kp)) obj.kp = Float32Array.from(obj.kp, (v) => (v === null ? NaN : v));
   return obj;
+}
+
+/** Close codes a page reconnects after (docs/protocol.md "Close codes and refusals"). */
+export const RETRIED = new Set([1001, 1005, 1006, 1011, 1012, 1013]);
+
+/** What a person can do about a refusal, from its reason (the table's last column, in words). */
+export function whatToDo(reason) {
+  const r = (reason || "").toLowerCase();
+  if (r.includes("invite") || r.includes("link")) {
+    if (r.includes("another") || r.includes("taken over")) {
+      return "This link was opened on another device. Carry on there, or reload this page to continue here.";
+    }
+    return "Ask your clinician for a new link.";
+  }
+  if (r.includes("taken over") || r.includes("another device") || r.includes("another connection")) {
+    return "It was opened on another device. Carry on there, or reload this page to continue here.";
+  }
+  if (r.includes("key") || r.includes("ticket")) return "Sign in again with another key (reload the page).";
+  if (r.includes("role") || r.includes("may not")) {
+    return "This key's role may not do this: sign in with a key that may (reload the page).";
+  }
+  if (r.includes("hello") || r.includes("protocol") || r.includes("table")) {
+    return "The page and the server disagree; reload the page, and tell your administrator if it persists.";
+  }
+  return "Reload the page to try again.";
+}
+
+/** How a closed socket is handled: {retry, state, text}. `ended`: the stream's `end` reason. */
+export function onClosed(code, reason, ended = null) {
+  const why = reason || ended || "";
+  if (code === 1000) {
+    return { retry: false, state: "ended",
+      text: `The session is over${why ? `: ${why}` : ""}. Its summary is on the Sessions page.` };
+  }
+  if (code === 1008) {
+    return { retry: false, state: "refused",
+      text: `Refused by the server: ${why || "not allowed"}. ${whatToDo(why)}` };
+  }
+  if (code === 1009) {
+    return { retry: false, state: "refused",
+      text: `The server refused a message as too large: ${why}. Reload the page; tell your administrator if it persists.` };
+  }
+  if (code === 1001 && ended) {
+    return { retry: true, state: "ended", text: `The stream ended: ${ended}. Waiting for it to come back…` };
+  }
+  if (code === 1013) {
+    return { retry: true, state: "reconnecting", text: `The server asked us to wait: ${why || "try again later"}` };
+  }
+  if (code === 1011) {
+    return { retry: true, state: "reconnecting", text: `Server error: ${why || "unknown"}; retrying after a pause…` };
+  }
+  return { retry: RETRIED.has(code) || code < 1000 || code >= 1014, state: "reconnecting",
+    text: "Connection lost, reconnecting…" };
 }
 
 export class AngleStream extends EventTarget {
@@ -47,6 +107,9 @@ export class AngleStream extends EventTarget {
     this.lastSeq = null;
     this.reconnects = 0;
     this.hellos = 0;
+    this.attempts = 0; // connections tried (tickets asked for, or sockets opened)
+    this.refusal = null; // {code, reason, text}: refused or over; never retried
+    this._refusedWith = null; // the reason of an `error` (seq null) before a close
     this._timer = null;
   }
 
@@ -81,19 +144,30 @@ export class AngleStream extends EventTarget {
     this._emit("status", { state, text });
   }
 
+  /** Refused or over: say so once, then never reconnect (the page decides what comes next). */
+  _halt(code, reason, state, text) {
+    this.refusal = { code, reason, text };
+    clearInterval(this._timer);
+    this._status(state, text);
+  }
+
   async _connect() {
-    if (this.stopped) return;
-    this._status(this.reconnects ? "reconnecting" : "connecting",
-      this.reconnects ? "Connection lost, reconnecting…" : "Connecting…");
+    if (this.stopped || this.refusal) return;
+    this.attempts += 1;
+    if (!this.reconnects) this._status("connecting", "Connecting…");
     let url;
     try {
       url = await this.url();
     } catch (err) {
-      const refused = err.status === 401 || err.status === 403;
-      this._status(refused ? "refused" : "reconnecting",
-        refused ? `Not allowed: ${err.detail}` : "Server not reachable, retrying…");
+      if ([401, 403, 404].includes(err.status)) {
+        const what = err.status === 401 ? "Sign in again with a valid key (reload the page)." : whatToDo(err.detail);
+        return this._halt(err.status, err.detail, "refused", `Not allowed: ${err.detail}. ${what}`);
+      }
+      this._status("reconnecting", "Server not reachable, retrying…");
       return this._retry();
     }
+    this._refusedWith = null;
+    this._ended = null;
     const ws = new WebSocket(url);
     ws.binaryType = "arraybuffer";
     this.ws = ws;
@@ -107,21 +181,16 @@ export class AngleStream extends EventTarget {
       this.ws = null;
       this.hello = null;
       if (this.stopped) return;
-      if (ev.code === 1001 && this._ended) {
-        this._status("ended", `The stream ended: ${this._ended}`);
-      } else if (ev.code === 1008) {
-        this._status("refused", `Refused by the server: ${ev.reason || "not allowed"}`);
-      } else {
-        this._status("reconnecting", ev.code === 1013
-          ? `The server asked us to wait: ${ev.reason || "try again later"}`
-          : "Connection lost, reconnecting…");
-      }
+      const next = onClosed(ev.code, ev.reason || this._refusedWith, this._ended);
+      if (!next.retry) return this._halt(ev.code, ev.reason || this._refusedWith || this._ended, next.state, next.text);
+      this._status(next.state, next.text);
+      if (ev.code === 1011) this.retryMs = Math.max(this.retryMs, 2000);
       this._retry();
     };
   }
 
   _retry() {
-    if (this.stopped) return;
+    if (this.stopped || this.refusal) return;
     this.reconnects += 1;
     const wait = this.retryMs;
     this.retryMs = Math.min(this.retryMs * 2, 5000);
@@ -139,6 +208,7 @@ export class AngleStream extends EventTarget {
         this._emit("hello", { hello: msg });
       } else {
         if (msg.type === "end") this._ended = msg.reason || "ended";
+        if (msg.type === "error" && msg.seq === null) this._refusedWith = msg.reason || null;
         this._emit("message", { msg });
       }
       return;
