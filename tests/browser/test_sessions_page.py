@@ -219,8 +219,12 @@ def test_a_session_shows_its_summary_plots_its_angles_and_downloads(serve: Any, 
             assert "endheader" in Path(info.value.path()).read_text(encoding="utf-8")
             assert not [u for u in urls if key in u or "ticket=" in u], urls
 
-            # a key revoked while the page is open: the next request asks for a key, then goes on
-            server.store.revoke_api_key(server.store.list_api_keys()[0].id)
+            # a key revoked (by an admin, over REST) while the page is open: the next request asks
+            # for a key, then goes on
+            admin = server.store.create_api_key(name="admin", role=Role.ADMIN)[1]
+            with api(server, admin) as http:
+                revoked = http.delete(f"/api/keys/{server.store.list_api_keys()[0].id}")
+                assert revoked.status_code in (200, 204), revoked.text
             again = clinician(server)
             with page.expect_download() as info:
                 page.get_by_test_id("download-csv").click()

@@ -260,7 +260,8 @@ def test_a_push_worker_answers_each_frame_refuses_garbage_and_survives_a_kill() 
         with pytest.raises(RuntimeError, match="in flight"):
             worker.submit(jpegs[1], 10.5)
         assert until_done(worker, 10.0).frames[-1].t == 10.0  # valid or not: one image is little
-        worker.submit(b"\xff\xd8\xff" + b"\x00" * 100 + b"\xff\xd9", 11.0)  # passes the cheap checks
+        sof = b"\xff\xc0\x00\x11\x08\x00\x10\x00\x10\x03\x01\x22\x00\x02\x11\x01\x03\x11\x01"  # 16x16
+        worker.submit(b"\xff\xd8" + sof + b"\x00" * 100 + b"\xff\xd9", 11.0)  # passes the header checks
         assert "do not decode" in until_done(worker, 11.0).failed
         worker.submit(jpegs[1], 12.0)
         assert until_done(worker, 12.0).frames[-1].t == 12.0
