@@ -88,15 +88,46 @@ class StoreClosedError(StoreError):
 
 
 class SessionState(enum.Enum):
+    """Where a session is in its life (the one table of states; docs/protocol.md links here).
+
+    ===========  ==========================================  ============================  ==========
+    state        meaning                                     stored with it                next
+    ===========  ==========================================  ============================  ==========
+    created      made, nothing recorded yet                  -                             recording
+    recording    a recorder is appending frames              ``lease_until``: the          waiting,
+                                                             recording process's lease,    stopped,
+                                                             renewed with each batch and   interrupted
+                                                             at start and resume
+    waiting      an invite's connection dropped; the same    ``resume_until``: the         recording,
+                 invite may reconnect and the recording      grace's deadline (Unix s)     stopped,
+                 goes on (frames appended; the gap shows                                   interrupted
+                 in the frame times)
+    stopped      ended by a stop, the invite's ``finish``,   ``ended_at``                  (final)
+                 or the grace running out; summarised
+    interrupted  the recording process died or failed       ``ended_at``, ``end_reason``  (final)
+    ===========  ==========================================  ============================  ==========
+
+    At start-up (``recover_interrupted``) a single server marks every *recording* session
+    interrupted (its recorder was this process, now gone); *waiting* sessions stay waiting until
+    their deadline and may be resumed by their invite. A store shared by several replicas would
+    instead mark interrupted only the recording sessions whose ``lease_until`` has passed, and
+    stop the waiting ones whose ``resume_until`` has passed: both times are in the row, so any
+    replica can decide.
+    """
+
     CREATED = "created"
     RECORDING = "recording"
+    WAITING = "waiting"
     STOPPED = "stopped"
     INTERRUPTED = "interrupted"
 
 
+RECORDING_LEASE_S = 30.0  # how long a recording's lease lasts past its latest batch (lease_until)
+
 TRANSITIONS: Mapping[SessionState, frozenset[SessionState]] = {
     SessionState.CREATED: frozenset({SessionState.RECORDING}),
-    SessionState.RECORDING: frozenset({SessionState.STOPPED, SessionState.INTERRUPTED}),
+    SessionState.RECORDING: frozenset({SessionState.WAITING, SessionState.STOPPED, SessionState.INTERRUPTED}),
+    SessionState.WAITING: frozenset({SessionState.RECORDING, SessionState.STOPPED, SessionState.INTERRUPTED}),
     SessionState.STOPPED: frozenset(),
     SessionState.INTERRUPTED: frozenset(),
 }
@@ -133,6 +164,7 @@ class Session:
     ``stream`` (layout of the raw rotations) and ``channels`` (names of the angle columns) are
     set by ``start_session``. ``n_frames``, ``t_first``, ``t_last`` summarise the stored series
     (capture seconds; None while empty). ``end_reason`` says why it was interrupted.
+    ``resume_until`` and ``lease_until``: see ``SessionState``.
     """
 
     id: str
@@ -151,6 +183,8 @@ class Session:
     n_frames: int = 0
     t_first: float | None = None
     t_last: float | None = None
+    resume_until: float | None = None  # waiting: the deadline for the invite to reconnect
+    lease_until: float | None = None  # recording: the recording process's lease
 
     @property
     def duration_s(self) -> float:
@@ -433,11 +467,20 @@ class Store(Protocol):
         ...
 
     def stop_session(self, session_id: str) -> Session:
-        """RECORDING -> STOPPED."""
+        """RECORDING or WAITING -> STOPPED."""
+        ...
+
+    def pause_session(self, session_id: str, *, resume_until: float) -> Session:
+        """RECORDING -> WAITING until ``resume_until`` (Unix seconds): the invite's connection
+        dropped and may come back."""
+        ...
+
+    def resume_session(self, session_id: str) -> Session:
+        """WAITING -> RECORDING: the invite reconnected; frames are appended after the stored ones."""
         ...
 
     def mark_interrupted(self, session_id: str, *, reason: str) -> Session:
-        """RECORDING -> INTERRUPTED (the recorder died); its frames are kept."""
+        """RECORDING or WAITING -> INTERRUPTED (the recorder died); its frames are kept."""
         ...
 
     def delete_session(self, session_id: str, *, actor: str) -> None:

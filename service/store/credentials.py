@@ -27,7 +27,7 @@ __all__ = ["INVITE_PREFIX", "KEY_PREFIX", "MAX_INVITE_TTL_S"]
 
 KEY_PREFIX, INVITE_PREFIX = "jak", "jai"
 MAX_INVITE_TTL_S = 7 * 24 * 3600.0
-_OPEN_STATES = (SessionState.CREATED.value, SessionState.RECORDING.value)
+_OPEN_STATES = (SessionState.CREATED.value, SessionState.RECORDING.value, SessionState.WAITING.value)
 
 
 def _key(row: sqlite3.Row) -> ApiKey:

@@ -178,11 +178,14 @@ class SessionRecorder:
         if full:
             self._wake.set()
 
-    def record(self, frame: RotationFrame, raw: AngleFrame, filtered: AngleFrame) -> None:
-        """``append`` for the live pipeline's objects (the frame's keypoints when it has P)."""
+    def record(self, frame: RotationFrame, raw: AngleFrame, filtered: AngleFrame, *,
+               t_offset: float = 0.0) -> None:
+        """``append`` for the live pipeline's objects (the frame's keypoints when it has P), at
+        ``frame.t + t_offset`` (a resumed connection whose clock started again)."""
         kp = frame.keypoints
         keep_kp = kp is not None and self._P > 0 and np.shape(kp) == (self._P, 3)
-        self.append(frame.t, valid=frame.valid and raw.valid, reason=frame.reason or raw.reason or "",
+        self.append(frame.t + t_offset, valid=frame.valid and raw.valid,
+                    reason=frame.reason or raw.reason or "",
                     raw=raw.angles, filtered=filtered.angles, R=frame.R, root=frame.root,
                     keypoints=kp if keep_kp else None)
 
@@ -211,6 +214,20 @@ class SessionRecorder:
             self.store.mark_interrupted(self.session_id, reason=reason or "recording aborted")
         else:
             self.store.stop_session(self.session_id)
+
+    def release(self) -> None:
+        """Commit what is queued and stop the thread, leaving the session's state as it is (a
+        WAITING session stays resumable by another recorder). Idempotent once CLOSED."""
+        if self._state is RecorderState.CLOSED:
+            return
+        self._stopping = True
+        self._wake.set()
+        self._thread.join()
+        failed = self._state is RecorderState.FAILED
+        self._state = RecorderState.CLOSED
+        if failed:
+            raise RecorderError(f"session {self.session_id}: frames after t = {self._last_committed_t} s "
+                                f"were not stored") from self._error
 
     def __enter__(self) -> Self:
         return self
@@ -302,7 +319,9 @@ def recover_interrupted(store: Store, *, reason: str = "the server stopped while
     """Mark every session still RECORDING as INTERRUPTED, keeping its frames; returns their ids.
 
     Run once at start-up, before any recorder starts: with one server per data directory, a
-    session left RECORDING belongs to a process that died (SIGKILL, crash, power loss).
+    session left RECORDING belongs to a process that died (SIGKILL, crash, power loss). WAITING
+    sessions are left alone: their invite may still resume them until ``resume_until`` (see
+    ``SessionState``; the server stops those whose deadline passes).
     """
     ids: list[str] = []
     while True:

@@ -44,6 +44,7 @@ from typing import TYPE_CHECKING, Any, Literal, Self
 from service.frames import StreamInfo
 from service.store import credentials
 from service.store.base import (
+    RECORDING_LEASE_S,
     ApiKey,
     AuditEntry,
     ErasureReport,
@@ -85,7 +86,8 @@ __all__ = ["DB_FILENAME", "SqliteStore", "StoreState"]
 DB_FILENAME = "jointangles.sqlite3"
 _TRANSIENT = ("SQLITE_BUSY", "SQLITE_LOCKED", "SQLITE_IOERR", "SQLITE_FULL", "SQLITE_CANTOPEN")
 _SESSION_COLS = ("id, subject, exercise, notes, consent, provenance, state, created_at, started_at, "
-                 "ended_at, end_reason, stream, channels, n_frames, t_first, t_last")
+                 "ended_at, end_reason, stream, channels, n_frames, t_first, t_last, resume_until, "
+                 "lease_until")
 _BATCH_COLS = ("n, n_channels, n_segments, n_keypoints, t, valid, reasons, raw, filtered, rotations, "
                "root, keypoints")
 
@@ -279,32 +281,56 @@ class SqliteStore:
         if not all(isinstance(c, str) and c for c in names) or len(set(names)) != len(names):
             raise ValueError(f"channels: expected unique non-empty names, got {names}")
         sets = ("started_at = ?, stream = ?, channels = ?, n_channels = ?, n_segments = ?, "
-                "n_keypoints = ?")
-        args: tuple[Any, ...] = (self._clock(), stream_to_json(stream), dumps("channels", list(names)),
-                                 len(names), len(stream.segments), len(stream.keypoint_names))
+                "n_keypoints = ?, lease_until = ?")
+        now = self._clock()
+        args: tuple[Any, ...] = (now, stream_to_json(stream), dumps("channels", list(names)),
+                                 len(names), len(stream.segments), len(stream.keypoint_names),
+                                 now + RECORDING_LEASE_S)
         if provenance is not None:
             sets += ", provenance = ?"
             args += (dumps_object("provenance", provenance),)
-        self._transition(session_id, SessionState.RECORDING, sets, args)
+        self._transition(session_id, SessionState.RECORDING, sets, args, source=SessionState.CREATED)
         return self.get_session(session_id)
 
     def stop_session(self, session_id: str) -> Session:
-        """RECORDING -> STOPPED."""
-        self._transition(session_id, SessionState.STOPPED, "ended_at = ?", (self._clock(),))
+        """RECORDING or WAITING -> STOPPED."""
+        self._transition(session_id, SessionState.STOPPED,
+                         "ended_at = ?, resume_until = NULL, lease_until = NULL", (self._clock(),))
+        return self.get_session(session_id)
+
+    def pause_session(self, session_id: str, *, resume_until: float) -> Session:
+        """RECORDING -> WAITING until ``resume_until`` (Unix seconds); the lease is given up."""
+        if not math.isfinite(resume_until):
+            raise ValueError(f"resume_until: expected Unix seconds, got {resume_until!r}")
+        self._transition(session_id, SessionState.WAITING, "resume_until = ?, lease_until = NULL",
+                         (float(resume_until),))
+        return self.get_session(session_id)
+
+    def resume_session(self, session_id: str) -> Session:
+        """WAITING -> RECORDING, with a new lease; the layout fixed at start stays."""
+        self._transition(session_id, SessionState.RECORDING, "resume_until = NULL, lease_until = ?",
+                         (self._clock() + RECORDING_LEASE_S,), source=SessionState.WAITING)
         return self.get_session(session_id)
 
     def mark_interrupted(self, session_id: str, *, reason: str) -> Session:
-        """RECORDING -> INTERRUPTED, keeping every committed frame."""
-        self._transition(session_id, SessionState.INTERRUPTED, "ended_at = ?, end_reason = ?",
+        """RECORDING or WAITING -> INTERRUPTED, keeping every committed frame."""
+        self._transition(session_id, SessionState.INTERRUPTED,
+                         "ended_at = ?, end_reason = ?, resume_until = NULL, lease_until = NULL",
                          (self._clock(), check_text("reason", reason, max_len=500)))
         return self.get_session(session_id)
 
-    def _transition(self, session_id: str, target: SessionState, sets: str, args: tuple[Any, ...]) -> None:
+    def _transition(self, session_id: str, target: SessionState, sets: str, args: tuple[Any, ...], *,
+                    source: SessionState | None = None) -> None:
+        """``source``: the one state this operation starts from (start: created; resume: waiting)."""
         with self._tx("IMMEDIATE") as conn:
             row = conn.execute("SELECT state FROM sessions WHERE id = ?", (session_id,)).fetchone()
             if row is None:
                 raise NotFoundError(f"no session {session_id!r}")
-            check_transition(session_id, SessionState(row[0]), target)
+            current = SessionState(row[0])
+            if source is not None and current is not source:
+                raise SessionStateError(f"session {session_id}: cannot go to {target.value} from "
+                                        f"{current.value}; expected the session to be {source.value}")
+            check_transition(session_id, current, target)
             conn.execute(f"UPDATE sessions SET state = ?, {sets} WHERE id = ?",
                          (target.value, *args, session_id))
 
@@ -359,8 +385,8 @@ class SqliteStore:
                          (session_id, seq, t0, t1, self._clock(), batch.n, batch.n_channels,
                           batch.n_segments, batch.n_keypoints, *blobs))
             conn.execute("UPDATE sessions SET n_batches = n_batches + 1, n_frames = n_frames + ?, "
-                         "t_first = coalesce(t_first, ?), t_last = ? WHERE id = ?",
-                         (batch.n, t0, t1, session_id))
+                         "t_first = coalesce(t_first, ?), t_last = ?, lease_until = ? WHERE id = ?",
+                         (batch.n, t0, t1, self._clock() + RECORDING_LEASE_S, session_id))
         return seq
 
     def read_series(self, session_id: str, *, start_s: float | None = None,
@@ -520,7 +546,8 @@ def _session(row: sqlite3.Row) -> Session:
         ended_at=row["ended_at"], end_reason=row["end_reason"],
         stream=None if row["stream"] is None else stream_from_json(row["stream"]),
         channels=() if row["channels"] is None else tuple(loads_list(row["channels"])),
-        n_frames=row["n_frames"], t_first=row["t_first"], t_last=row["t_last"])
+        n_frames=row["n_frames"], t_first=row["t_first"], t_last=row["t_last"],
+        resume_until=row["resume_until"], lease_until=row["lease_until"])
 
 
 def _batch(row: sqlite3.Row) -> FrameSeries:

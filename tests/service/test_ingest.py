@@ -395,6 +395,7 @@ def test_a_patient_invite_records_its_own_session_from_landmarks(tmp_path: Path)
                     ws.send(landmark_frame(k / 30, figure))
                 next_frame(ws)
                 assert wait_for(lambda: store.get_session(session.id).n_frames >= 60, timeout=10)
+                ws.send(json.dumps({"type": "finish"}))  # "Finish": a bare close waits to resume
             assert wait_for(lambda: store.get_session(session.id).state.value == "stopped", timeout=10)
             with pytest.raises(InvalidStatus):  # an invite cannot watch the clinic's camera
                 connect(f"ws://{addr}/ws/live?invite={token}").close()

@@ -148,8 +148,9 @@ def test_list_filters_and_paging(store: SqliteStore, clock: Clock) -> None:
         store.list_sessions(since=float("nan"))
 
 
-OPS = ("start", "stop", "interrupt", "append")
-ALLOWED = {SessionState.CREATED: {"start"}, SessionState.RECORDING: {"stop", "interrupt", "append"},
+OPS = ("start", "stop", "interrupt", "append", "pause", "resume")
+ALLOWED = {SessionState.CREATED: {"start"}, SessionState.RECORDING: {"stop", "interrupt", "append", "pause"},
+           SessionState.WAITING: {"stop", "interrupt", "resume"},
            SessionState.STOPPED: set(), SessionState.INTERRUPTED: set()}
 
 
@@ -159,6 +160,8 @@ def session_in(store: SqliteStore, state: SessionState) -> str:
         store.stop_session(s.id)
     elif state is SessionState.INTERRUPTED:
         store.mark_interrupted(s.id, reason="test")
+    elif state is SessionState.WAITING:
+        store.pause_session(s.id, resume_until=2e9)
     assert store.get_session(s.id).state is state
     return s.id
 
@@ -170,6 +173,10 @@ def do(store: SqliteStore, op: str, sid: str) -> None:
         store.stop_session(sid)
     elif op == "interrupt":
         store.mark_interrupted(sid, reason="crash")
+    elif op == "pause":
+        store.pause_session(sid, resume_until=2e9)
+    elif op == "resume":
+        store.resume_session(sid)
     else:
         store.append_frames(sid, batch(np.random.default_rng(0), 0.0, 3))
 
@@ -181,7 +188,8 @@ def test_state_transitions_are_checked(store: SqliteStore, state: SessionState, 
     if op in ALLOWED[state]:
         do(store, op, sid)
         return
-    expected = {"start": "created", "stop": "recording", "interrupt": "recording", "append": "recording"}[op]
+    expected = {"start": "created", "stop": "recording", "interrupt": "recording", "append": "recording",
+                "pause": "recording", "resume": "waiting"}[op]
     with pytest.raises(SessionStateError, match=rf"session {sid}: .*{state.value}.*expected .*{expected}"):
         do(store, op, sid)
     assert store.get_session(sid).state is state
@@ -474,15 +482,18 @@ def test_a_busy_wal_checkpoint_after_erasure_is_retried_then_reported(tmp_path: 
 
 
 def test_audit_rows_written_before_hashing_are_rewritten_once_by_migration_2(tmp_path: Path) -> None:
-    with SqliteStore(tmp_path, migrations=load_migrations()[:1]) as old:  # the schema before 0002
-        sid = new_session(old, "P-LEGACY").id
+    with SqliteStore(tmp_path, migrations=load_migrations()[:1]):  # the schema before 0002
+        pass
     conn = sqlite3.connect(tmp_path / DB_FILENAME)  # what the software before 0002 wrote: the pseudonym
+    sid = "0" * 32
     with conn:
+        conn.execute("INSERT INTO sessions (id, subject, consent, provenance, created_at) "
+                     "VALUES (?, 'P-LEGACY', '{}', '{}', 1)", (sid,))
         conn.execute("INSERT INTO audit_log (at, actor, action, session_id, subject) "
                      "VALUES (1, 'key:dr', 'read', ?, 'P-LEGACY')", (sid,))
     conn.close()
     with SqliteStore(tmp_path) as store:
-        assert store.applied == [2]
+        assert store.applied == [2, 3]
         assert [e.action for e in store.list_audit(subject="P-LEGACY").items] == ["read"]
         store.erase_subject("P-LEGACY", actor="key:admin")
         assert b"P-LEGACY" not in db_bytes(store)
@@ -494,15 +505,15 @@ def test_audit_rows_written_before_hashing_are_rewritten_once_by_migration_2(tmp
 
 def test_migrations_apply_once_and_reopen_is_a_no_op(tmp_path: Path) -> None:
     with SqliteStore(tmp_path) as s:
-        assert s.applied == [1, 2] and s.schema_version == 2
+        assert s.applied == [1, 2, 3] and s.schema_version == 3
         conn = sqlite3.connect(s.path)
         assert conn.execute("SELECT version, name FROM schema_version").fetchall() == [
-            (1, "initial"), (2, "audit_subject_hash")]
+            (1, "initial"), (2, "audit_subject_hash"), (3, "session_waiting")]
         assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
         conn.close()
         sid = new_session(s).id
     with SqliteStore(tmp_path) as s:
-        assert s.applied == [] and s.schema_version == 2 and s.get_session(sid).subject == "P001"
+        assert s.applied == [] and s.schema_version == 3 and s.get_session(sid).subject == "P001"
     assert stat.S_IMODE(os.stat(tmp_path / DB_FILENAME).st_mode) == 0o600
 
 
@@ -559,7 +570,7 @@ def test_migration_files_are_checked(tmp_path: Path) -> None:
                             "  SELECT 1;\nEND;\n-- trailing\n")[1].endswith("END;")
     with pytest.raises(ValueError, match="incomplete SQL statement"):
         split_statements("CREATE TABLE a (x)")
-    assert [m.version for m in load_migrations()] == [1, 2]
+    assert [m.version for m in load_migrations()] == [1, 2, 3]
 
 
 def test_threads_share_the_store(store: SqliteStore) -> None:

@@ -14,6 +14,9 @@
   rig, as the server's own camera does, and the angle frames come back on the same socket (it is
   a subscriber of its own stream). Both kinds get an ``ack`` with counters at most once per
   ``ack_interval_s`` when something changed (``link.run_link``).
+- An invite's connection may send ``{"type": "finish"}`` (text, the patient's "Finish" button):
+  its session is stopped and summarised and the connection closed with 1000. Without it, a closed
+  connection leaves the session waiting for the same invite to reconnect (``link`` module).
 - The connection follows its grant (``link.run_link``): a revoked key or an expired or revoked
   invite closes it within a second, with an ``error`` giving the reason and 1008.
 """
@@ -34,6 +37,7 @@ from service.server.ingest.link import (
     IngestHub,
     Outcome,
     delivered,
+    is_finish,
     link_for,
     ready_message,
     receive_hello,
@@ -44,6 +48,7 @@ from service.server.ingest.link import (
     stream_extractor,
 )
 from service.server.live import LiveStream
+from service.server.sessions.recording import request_finish
 
 __all__ = ["router", "serve_ingest"]
 
@@ -92,6 +97,12 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
                 return message
             seq = link.received
             link.received += 1
+            if isinstance(message, str) and is_finish(message):  # the patient's "Finish" button
+                if request_finish(rt, link.session):
+                    return (1000, "session finished")
+                refused = "finish: nothing is recorded on this connection (an invite's, from its 1st frame)"
+                await delivered(sub, reject(link, sub, seq, refused))
+                continue
             start = time.perf_counter()
             try:
                 stream.process(decoder.decode(message))

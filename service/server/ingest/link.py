@@ -15,7 +15,14 @@ A running connection follows its grant (``service.server.grants``, kind ``INGEST
 registers the key (a ticket carries its key's) or invite that opened it in ``Runtime.grants`` and
 unregisters it when the connection ends. A revoked key, an expired or revoked invite ends it
 within a second: an ``error`` (seq null) with the reason, then 1008. Its stream then ends as any
-closed connection's does (``IngestHub.unregister``: an invite's recording stops).
+closed connection's does (``IngestHub.unregister``).
+
+One connection per invite: a new one with the same invite takes over (``IngestHub.register``
+closes the old one with an ``error`` and 1008 "taken over by another connection"; after a network
+drop the old socket is often still half-open) and the invite's recording goes on on the new
+connection. A closed invite connection leaves its session waiting for a reconnection
+(``service.server.sessions.recording``: ``GRACE_S``, ``SessionState.WAITING``), unless the client
+sent ``{"type": "finish"}`` first.
 """
 
 from __future__ import annotations
@@ -43,15 +50,19 @@ from service.server.ingest.hello import HelloError
 from service.server.live import LiveStream, StreamExtractor
 from service.server.protocol import PROTOCOL_VERSION, hello_message
 from service.server.runtime import LIVE_STREAM, Runtime
+from service.server.sessions.recording import request_finish
 
-__all__ = ["CLOSE_SERVER_ERROR", "CLOSE_TOO_BIG", "HubDep", "IngestConfig", "IngestHub", "Link", "Outcome",
-           "delivered", "error_message", "get_hub", "link_for", "ready_message", "receive_hello",
-           "receive_message", "refuse", "reject", "run_link", "stream_extractor"]
+__all__ = ["CLOSE_SERVER_ERROR", "CLOSE_TAKEN_OVER", "CLOSE_TOO_BIG", "TAKEN_OVER", "HubDep",
+           "IngestConfig", "IngestHub", "Link", "Outcome", "delivered", "error_message", "get_hub",
+           "is_finish", "link_for", "ready_message", "receive_hello", "receive_message", "refuse",
+           "reject", "run_link", "stream_extractor"]
 
 log = logging.getLogger("jointangles.ingest")
 
 CLOSE_TOO_BIG = 1009  # a message over the size limit
 CLOSE_SERVER_ERROR = 1011
+CLOSE_TAKEN_OVER = 1008  # another connection with the same invite replaced this one
+TAKEN_OVER = "taken over by another connection"
 DELIVERY_TIMEOUT_S = 10.0  # ``delivered`` gives up after this (the sender closes a stuck client sooner)
 
 
@@ -105,6 +116,8 @@ class Link:
     dropped: int = 0  # camera: frames replaced while the estimator was busy
     processed: int = 0  # camera: frames estimated
     last_error: str = ""
+    taken_over: bool = False  # another connection with the same invite replaced this one
+    close: Callable[[int, str], None] | None = None  # set by ``run_link``: end the connection
     handle_s: deque[float] = field(default_factory=lambda: deque(maxlen=600))  # server time per frame
     estimate_s: deque[float] = field(default_factory=lambda: deque(maxlen=60))  # camera only
 
@@ -158,6 +171,15 @@ class IngestHub:
                 return sid
 
     def register(self, link: Link, stream: LiveStream) -> None:
+        """Add the stream; an invite's other connection (ingest or camera) is taken over: closed
+        with 1008, its recording going on on this one (``invite_stream_started``)."""
+        if link.session is not None and link.access.actor.startswith("invite:"):
+            for old in list(self.links.values()):
+                if old.access.actor == link.access.actor and not old.taken_over:
+                    log.info("%s %s: taken over by %s", old.kind, old.stream_id, link.stream_id)
+                    old.taken_over = True
+                    if old.close is not None:
+                        old.close(CLOSE_TAKEN_OVER, TAKEN_OVER)
         self.runtime.streams[link.stream_id] = stream
         self.links[link.stream_id] = link
         if self.on_register is not None:
@@ -183,6 +205,17 @@ def _endpoint(link: Link) -> str:
 def link_for(kind: str, stream_id: str, access: Access) -> Link:
     """A connection's ``Link``, bound to the invite's session when its access carries one."""
     return Link(kind=kind, stream_id=stream_id, access=access, session=getattr(access, "session_id", None))
+
+
+def is_finish(text: str) -> bool:
+    """Whether a text message is ``{"type": "finish"}`` (an invite ends its session)."""
+    if len(text) > 256:
+        return False
+    try:
+        doc = json.loads(text)
+    except (ValueError, RecursionError):
+        return False
+    return isinstance(doc, dict) and doc.get("type") == "finish"
 
 
 def error_message(seq: int | None, reason: str) -> str:
@@ -274,10 +307,15 @@ async def run_link(websocket: WebSocket, link: Link, sub: Subscriber, broadcaste
 
     grant = rt.grants.open(link.access.actor, end, session_id=link.session, kind=INGEST,
                            expires_at=await invite_expiry(rt, websocket, link.access))
+    link.close = end
+    if link.taken_over:  # replaced before it ran
+        end(CLOSE_TAKEN_OVER, TAKEN_OVER)
     try:
         await _run_link(websocket, link, sub, broadcaster, receive_loop, ack_interval_s, background, revoked)
     finally:
         rt.grants.close(grant)
+        if revoked.done() and not link.taken_over:  # a revoked or expired invite cannot resume:
+            request_finish(rt, link.session)  # its session ends with the connection
 
 
 async def _run_link(websocket: WebSocket, link: Link, sub: Subscriber, broadcaster: Broadcaster,

@@ -5,6 +5,13 @@ source); the recorder commits at least every 0.5 s, so a killed server loses at 
 second. ``detach`` ends it; ``summarise_session`` computes the summary from the raw series with a
 zero-phase filter (``core.analysis.summary``). A patient's invite records its own stream from the
 first frame (``invite_stream_started``/``invite_stream_ended``).
+
+An invite's recording outlives its connection: a closed connection leaves the session WAITING
+(``SessionState``) for ``GRACE_S``; the invite's next connection (or one that took over) goes on
+recording it from its first frame, its times shifted after the stored ones when its clock started
+again. It ends (stopped, summarised) on a stop, the invite's ``finish`` message
+(``request_finish``), a revoked or expired invite, or when the grace runs out. At shutdown a
+waiting session stays WAITING, so it is resumable after a restart until its deadline.
 """
 
 from __future__ import annotations
@@ -28,11 +35,13 @@ from service.store import RecorderError, Session, SessionRecorder, SessionState,
 if TYPE_CHECKING:
     from service.server.runtime import Runtime
 
-__all__ = ["SUMMARY_VERSION", "ActiveRecording", "attach", "detach", "fail", "invite_stream_ended",
-           "invite_stream_started", "stop_all_recordings", "stream_provenance", "summarise_session"]
+__all__ = ["GRACE_S", "SUMMARY_VERSION", "ActiveRecording", "attach", "detach", "end_invite_session", "fail",
+           "invite_stream_ended", "invite_stream_started", "request_finish", "stop_all_recordings",
+           "stream_provenance", "summarise_session"]
 
 log = logging.getLogger("jointangles")
 SUMMARY_VERSION = "core.analysis.summary/1"
+GRACE_S = 60.0  # how long an invite's dropped connection may resume its session (SessionState.WAITING)
 
 
 @dataclass
@@ -45,6 +54,10 @@ class ActiveRecording:
     listener: Any
     failed: str = ""
     latency_ms: list[float] = field(default_factory=list)  # capture -> processed, live clocks only
+    grace: asyncio.TimerHandle | None = None  # waiting for the invite to reconnect (``GRACE_S``)
+    finish: bool = False  # the invite asked to finish: its connection's close ends the session
+    paused_at: float | None = None  # Unix s: when its invite's connection dropped (while waiting)
+    t_offset: float = 0.0  # added to the stream's times: a resumed connection whose clock restarted
 
 
 def attach(rt: Runtime, store: Store, session: Session, stream: LiveStream) -> ActiveRecording:
@@ -55,22 +68,27 @@ def attach(rt: Runtime, store: Store, session: Session, stream: LiveStream) -> A
     # session was created on (a patient's invite records their own browser's stream)
     store.start_session(session.id, stream=ex.info, channels=[c.name for c in ex.filtered.channels],
                         provenance=stream_provenance(rt, stream, session.provenance))
-    recorder = SessionRecorder(store, session.id)
-    active = ActiveRecording(session.id, stream, recorder, None)
+    return _listen(ActiveRecording(session.id, stream, SessionRecorder(store, session.id), None))
+
+
+def _listen(active: ActiveRecording) -> ActiveRecording:
+    """Record every frame of ``active.stream`` from now on (the stream may be replaced later by
+    ``_move``: a resumed or taken-over invite's new connection)."""
 
     def listener(frame: LiveFrame) -> None:
-        if frame.rotation.info != ex.info or active.failed:
+        stream = active.stream
+        if frame.rotation.info != stream.extractor.info or active.failed:
             fail(active, "the stream changed layout (another estimator or table) during the session")
             return
         try:
-            recorder.record(frame.rotation, frame.raw, frame.filtered)
+            active.recorder.record(frame.rotation, frame.raw, frame.filtered, t_offset=active.t_offset)
         except Exception as exc:  # a bad frame must not stop the stream for its viewers
             fail(active, f"recording failed: {exc}")
         if stream.monotonic_clock:
             active.latency_ms.append((time.monotonic() - frame.rotation.t) * 1e3)
 
     active.listener = listener
-    stream.listeners.append(listener)
+    active.stream.listeners.append(listener)
     return active
 
 
@@ -124,8 +142,9 @@ def summarise_session(store: Store, session_id: str, *, latency_ms: list[float] 
 
 
 def invite_stream_started(rt: Runtime, store: Store, session_id: str | None, stream: LiveStream) -> None:
-    """A patient's invite connected (camera or landmark ingest): record its session on that
-    stream from its first frame, when the session has not started yet."""
+    """A patient's invite connected (camera or landmark ingest): from its first frame, record its
+    session on that stream when the session has not started yet, or go on recording it there when
+    it is waiting for this reconnection or another connection of the invite is taken over."""
     if session_id is None:
         return
 
@@ -133,38 +152,140 @@ def invite_stream_started(rt: Runtime, store: Store, session_id: str | None, str
         stream.listeners.remove(first_frame)
         try:
             session = store.get_session(session_id)
-            if session.state is SessionState.CREATED and session_id not in rt.recordings:
+            active = rt.recordings.get(session_id)
+            if session.state is SessionState.CREATED and active is None:
                 active = attach(rt, store, session, stream)
                 rt.recordings[session_id] = active
-                active.recorder.record(frame.rotation, frame.raw, frame.filtered)
                 store.audit(actor="invite", action="start", session_id=session_id, subject=session.subject)
+            elif session.state in (SessionState.RECORDING, SessionState.WAITING):
+                if session.stream != stream.extractor.info:
+                    raise ValueError("the new connection's layout (table, estimator) differs from the "
+                                     "recorded one")
+                if session.state is SessionState.WAITING:
+                    store.resume_session(session_id)
+                if active is None:  # waiting since before a restart: a new recorder goes on
+                    active = _listen(ActiveRecording(session_id, stream, SessionRecorder(store, session_id),
+                                                     None))
+                    rt.recordings[session_id] = active
+                    if session.resume_until is not None:
+                        active.paused_at = session.resume_until - GRACE_S
+                else:
+                    _move(active, stream)
+                active.t_offset = _offset(active, session, frame.rotation.t)
+                active.paused_at = None
+                store.audit(actor="invite", action="resume", session_id=session_id, subject=session.subject)
+            else:
+                return
+            active.recorder.record(frame.rotation, frame.raw, frame.filtered, t_offset=active.t_offset)
         except Exception as exc:  # the patient's stream goes on; the session says why it failed
-            log.error("session %s: could not start recording the invite's stream: %s", session_id, exc)
+            log.error("session %s: could not record the invite's stream: %s", session_id, exc)
 
     stream.listeners.append(first_frame)
 
 
-def invite_stream_ended(rt: Runtime, store: Store, session_id: str | None) -> None:
-    """The invite's connection closed: end its session (and its open sockets) and summarise it."""
-    active = rt.recordings.pop(session_id, None) if session_id is not None else None
+def _offset(active: ActiveRecording, session: Session, t: float) -> float:
+    """0 when the new connection's first time ``t`` comes after the recorded ones (the same clock
+    went on: the gap shows as it was); else the shift that puts it after the last recorded frame
+    by the wall-clock time the connection was away (a new page's clock starts again)."""
+    last = active.recorder.stats().last_appended_t
+    last = session.t_last if last is None else last
+    if last is None or t > last:
+        return 0.0
+    away = 0.0 if active.paused_at is None else max(0.0, time.time() - active.paused_at)
+    return last + max(away, 1e-3) - t
+
+
+def _move(active: ActiveRecording, stream: LiveStream) -> None:
+    """Record ``stream`` instead of the recording's current one (the grace, if any, is over)."""
+    if active.grace is not None:
+        active.grace.cancel()
+        active.grace = None
+    if active.listener in active.stream.listeners:
+        active.stream.listeners.remove(active.listener)
+    active.stream = stream
+    stream.listeners.append(active.listener)
+
+
+def request_finish(rt: Runtime, session_id: str | None) -> bool:
+    """The invite's ``finish`` message: its connection's close ends the session at once (stopped
+    and summarised) instead of waiting for a reconnection. False when nothing is recording."""
+    active = rt.recordings.get(session_id) if session_id is not None else None
     if active is None:
+        return False
+    active.finish = True
+    return True
+
+
+def invite_stream_ended(rt: Runtime, store: Store, session_id: str | None) -> None:
+    """An invite's connection closed. After a ``finish``: end its session and summarise it. When
+    another connection of the invite took over (its stream is still live): nothing. Otherwise the
+    session waits ``GRACE_S`` for the invite to reconnect (``SessionState.WAITING``), then ends."""
+    active = rt.recordings.get(session_id) if session_id is not None else None
+    if active is None or active.grace is not None:
         return
+    if rt.streams.get(active.stream.id) is active.stream and not active.finish:
+        return  # taken over: the recording goes on on the other connection's stream
+    if active.finish or active.failed:
+        end_invite_session(rt, store, active, "the patient finished" if active.finish else active.failed)
+        return
+    try:
+        loop = asyncio.get_running_loop()
+    except RuntimeError:  # no loop to time the grace (a synchronous caller): end it now
+        end_invite_session(rt, store, active, "the patient's connection closed")
+        return
+    if active.listener in active.stream.listeners:
+        active.stream.listeners.remove(active.listener)
+    try:
+        active.recorder.flush()
+        active.paused_at = time.time()
+        store.pause_session(active.session_id, resume_until=active.paused_at + GRACE_S)
+    except Exception as exc:  # the recorder or store failed: end it as a failed recording
+        fail(active, f"could not wait for the connection to resume: {exc}")
+        end_invite_session(rt, store, active, active.failed)
+        return
+    store.audit(actor="invite", action="wait", session_id=active.session_id, detail={"grace_s": GRACE_S})
+    active.grace = loop.call_later(GRACE_S, _grace_over, rt, store, active)
+
+
+def _grace_over(rt: Runtime, store: Store, active: ActiveRecording) -> None:
+    active.grace = None
+    if rt.recordings.get(active.session_id) is not active:
+        return
+    try:
+        end_invite_session(rt, store, active, f"the patient did not reconnect within {GRACE_S:g} s")
+    except Exception:  # a timer callback: log, never raise into the loop
+        log.exception("session %s: could not end it after the grace", active.session_id)
+
+
+def end_invite_session(rt: Runtime, store: Store, active: ActiveRecording, reason: str) -> None:
+    """End an invite's session now: stopped (interrupted when its recorder failed), its sockets
+    ended, summarised."""
+    if rt.recordings.get(active.session_id) is active:
+        del rt.recordings[active.session_id]
+    if active.grace is not None:
+        active.grace.cancel()
+        active.grace = None
     try:
         detach(active, interrupted=False)
     except RecorderError as exc:  # the session is marked interrupted; the stream's end goes on
         log.error("session %s: %s", active.session_id, exc)
         return
     finally:
-        rt.grants.end_session(active.session_id, "the session stopped: the patient's connection closed")
-    store.audit(actor="invite", action="stop", session_id=active.session_id)
+        rt.grants.end_session(active.session_id, f"the session stopped: {reason}")
+    store.audit(actor="invite", action="stop", session_id=active.session_id, detail={"reason": reason[:200]})
     if store.get_session(active.session_id).n_frames:
         summarise_session(store, active.session_id, latency_ms=active.latency_ms)
 
 
 async def stop_all_recordings(rt: Runtime, *, reason: str) -> None:
-    """At shutdown: end every recording (as interrupted: nobody stopped it)."""
+    """At shutdown: end every recording as interrupted (nobody stopped it), except a waiting
+    invite's session, which stays WAITING (resumable after a restart until its deadline)."""
     for active in list(rt.recordings.values()):
         try:
+            if active.grace is not None:
+                active.grace.cancel()
+                await asyncio.to_thread(active.recorder.release)
+                continue
             await asyncio.to_thread(detach, active, interrupted=True, reason=reason)
         except RecorderError as exc:  # marked interrupted already; end the others
             log.error("session %s: %s", active.session_id, exc)

@@ -1,0 +1,179 @@
+"""Invites for real patients, against a real uvicorn (issue 12, finding 3): one ingest connection per
+invite at a time (a new one takes over: the old one is closed with 1008 "taken over by another
+connection" and the recording goes on on the new one); a closed connection leaves the session
+WAITING for the same invite to reconnect within the grace (``recording.GRACE_S``), and the frames go
+on in the same session; only a stop, the invite's ``finish`` message or the grace running out ends
+it (stopped and summarised). A waiting session survives a server restart until its deadline.
+
+Each failed on the code before: a second connection recorded nothing and left the first one open,
+and closing any connection stopped the session at once.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from fastapi import FastAPI
+from websockets.exceptions import InvalidStatus
+from websockets.sync.client import ClientConnection, connect
+
+from service.capture.supervisor import WorkerConfig
+from service.server.app import create_app
+from service.server.sessions import recording
+from service.server.settings import Settings
+from service.store import InviteScope, Role, SessionState, SqliteStore
+from tests.service.ingest_clients import closed_with, landmark_frame
+from tests.service.serving import CONSENT, bearer, instance, running, wait_for, wait_ready
+from tests.service.stick_figures import stick_figure
+
+SQUAT = Path(__file__).resolve().parents[2] / "examples" / "squat_soma.npz"
+HELLO = {"type": "hello", "protocol": 1, "kind": "landmarks"}
+FIGURE = stick_figure(0.0, knee_flex_r=40.0, hip_flex_r=20.0)
+
+
+def invited(http: httpx.Client, store: SqliteStore) -> tuple[str, str]:
+    """A clinician's new session and an ingest invite for it: (session id, token)."""
+    clinician = store.create_api_key(name="Dr I", role=Role.CLINICIAN)[1]
+    created = http.post("/api/sessions", headers=bearer(clinician),
+                        json={"subject": "P12", "exercise": "squats", "consent": CONSENT})
+    assert created.status_code == 201, created.text
+    sid = created.json()["id"]
+    _, token = store.create_invite(sid, ttl_s=600, scopes=frozenset({InviteScope.INGEST}))
+    return sid, token
+
+
+@contextmanager
+def patient(addr: str, token: str) -> Iterator[ClientConnection]:
+    """The patient's page: an ingest connection with the invite, past its ``ready``."""
+    with connect(f"ws://{addr}/ws/ingest?invite={token}") as ws:
+        ws.send(json.dumps(HELLO))
+        doc = json.loads(ws.recv(timeout=30))
+        assert doc["type"] == "ready", doc
+        yield ws
+
+
+def send(ws: ClientConnection, t0: float, n: int = 30) -> None:
+    for k in range(n):
+        ws.send(landmark_frame(t0 + k / 30, FIGURE))
+
+
+def state(store: SqliteStore, sid: str) -> SessionState:
+    return store.get_session(sid).state
+
+
+def frames(store: SqliteStore, sid: str, n: int, what: str) -> None:
+    wait_for(lambda: store.get_session(sid).n_frames >= n, 10.0, what)
+
+
+def summarised(store: SqliteStore, sid: str) -> None:
+    """The summary follows the stop (computed right after it)."""
+    wait_for(lambda: store.get_summary(sid) is not None, 10.0, "the summary")
+
+
+def finish(ws: ClientConnection) -> tuple[int | None, str]:
+    ws.send(json.dumps({"type": "finish"}))
+    return closed_with(ws)
+
+
+def test_a_second_connection_with_the_same_invite_takes_over(
+        server: tuple[str, httpx.Client], store: SqliteStore) -> None:
+    addr, http = server
+    sid, token = invited(http, store)
+    with patient(addr, token) as first:
+        send(first, 0.0)
+        frames(store, sid, 30, "the first connection's frames")
+        # the first is left open, as a half-open socket after a network drop would be
+        with patient(addr, token) as second:
+            code, reason = closed_with(first)
+            assert (code, reason) == (1008, "taken over by another connection")
+            send(second, 2.0)
+            frames(store, sid, 60, "the second connection's frames, in the same session")
+            assert state(store, sid) is SessionState.RECORDING
+            assert finish(second)[0] == 1000
+    wait_for(lambda: state(store, sid) is SessionState.STOPPED, 5.0, "the finish")
+    stored = store.get_session(sid)
+    assert stored.n_frames == 60 and stored.t_last == pytest.approx(2.0 + 29 / 30)
+    summarised(store, sid)
+
+
+def test_a_closed_connection_resumes_within_the_grace(
+        server: tuple[str, httpx.Client], store: SqliteStore) -> None:
+    addr, http = server
+    sid, token = invited(http, store)
+    with patient(addr, token) as ws:
+        send(ws, 0.0)
+        frames(store, sid, 30, "the frames before the drop")
+    wait_for(lambda: state(store, sid) is SessionState.WAITING, 5.0, "the wait for a reconnection")
+    waiting = store.get_session(sid)
+    assert waiting.resume_until == pytest.approx(time.time() + recording.GRACE_S, abs=5.0)
+    with patient(addr, token) as ws:
+        send(ws, 5.0)
+        frames(store, sid, 60, "the frames after the reconnection")
+        assert state(store, sid) is SessionState.RECORDING
+        assert store.get_session(sid).resume_until is None
+        assert finish(ws)[0] == 1000
+    wait_for(lambda: state(store, sid) is SessionState.STOPPED, 5.0, "the finish")
+    t = store.read_series(sid).t
+    assert len(t) == 60 and float(np.max(np.diff(t))) == pytest.approx(5.0 - 29 / 30)  # the gap shows
+
+
+def test_the_grace_running_out_stops_and_summarises_the_session(
+        server: tuple[str, httpx.Client], store: SqliteStore, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(recording, "GRACE_S", 1.0)
+    addr, http = server
+    sid, token = invited(http, store)
+    with patient(addr, token) as ws:
+        send(ws, 0.0)
+        frames(store, sid, 30, "the frames before the drop")
+    wait_for(lambda: state(store, sid) is SessionState.WAITING, 5.0, "the wait")
+    wait_for(lambda: state(store, sid) is SessionState.STOPPED, 5.0, "the end of the grace")
+    summarised(store, sid)
+    with pytest.raises(InvalidStatus), patient(addr, token):  # the link is spent: the session ended
+        pass
+
+
+def test_finish_ends_the_session_at_once(server: tuple[str, httpx.Client], store: SqliteStore) -> None:
+    addr, http = server
+    sid, token = invited(http, store)
+    with patient(addr, token) as ws:
+        send(ws, 0.0)
+        frames(store, sid, 30, "the frames")
+        code, reason = finish(ws)
+    assert code == 1000 and "finished" in reason
+    wait_for(lambda: state(store, sid) is SessionState.STOPPED, 2.0, "the finish")
+    summarised(store, sid)
+    assert store.get_session(sid).n_frames == 30
+
+
+def serve(store: SqliteStore) -> FastAPI:
+    source = WorkerConfig(source=f"replay:{SQUAT}", table="soma_gemx", replay_speed=2.0, loop=True)
+    return create_app(settings=Settings(instance=instance()), store=store, source=source)
+
+
+def test_a_waiting_session_survives_a_restart_until_its_deadline(store: SqliteStore) -> None:
+    with running(serve(store)) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
+        wait_ready(http)
+        sid, token = invited(http, store)
+        with patient(addr, token) as ws:
+            send(ws, 0.0)
+            frames(store, sid, 30, "the frames before the drop")
+        wait_for(lambda: state(store, sid) is SessionState.WAITING, 5.0, "the wait")
+    assert state(store, sid) is SessionState.WAITING  # the shutdown left it resumable
+    with running(serve(store)) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
+        wait_ready(http)
+        assert state(store, sid) is SessionState.WAITING  # not marked interrupted at start-up
+        with patient(addr, token) as ws:
+            send(ws, 0.0)  # a new page: its clock starts again; the frames go after the stored ones
+            frames(store, sid, 60, "the frames after the restart")
+            assert state(store, sid) is SessionState.RECORDING
+            assert finish(ws)[0] == 1000
+        wait_for(lambda: state(store, sid) is SessionState.STOPPED, 5.0, "the finish")
+    t = store.read_series(sid).t
+    assert len(t) == 60 and bool(np.all(np.diff(t) > 0))
