@@ -14,6 +14,7 @@ import asyncio
 import contextlib
 import gc
 import logging
+import time
 from collections.abc import AsyncIterator
 from dataclasses import replace
 
@@ -30,7 +31,12 @@ from service.server.live import LiveStream, StreamExtractor
 from service.server.runtime import LIVE_STREAM, Runtime, StoreKeys
 from service.server.sessions import imports as session_imports
 from service.server.sessions import routes as session_routes
-from service.server.sessions.recording import invite_stream_ended, invite_stream_started, stop_all_recordings
+from service.server.sessions.recording import (
+    arm_waiting_sessions,
+    invite_stream_ended,
+    invite_stream_started,
+    stop_all_recordings,
+)
 from service.server.settings import Settings
 from service.source_spec import is_live
 from service.store import NotFoundError, SessionStateError, Store, StoreUnavailableError, recover_interrupted
@@ -79,6 +85,9 @@ async def _start(rt: Runtime) -> None:
     if interrupted:
         log.warning("sessions left recording by a stopped server, now marked interrupted: %s",
                     ", ".join(interrupted))
+    waiting = arm_waiting_sessions(rt, rt.store, now=time.time())  # each ends at its deadline
+    if waiting:
+        log.info("sessions waiting for their patient to reconnect: %s", ", ".join(waiting))
     sup = await asyncio.to_thread(WorkerSupervisor, rt.source, instance=rt.settings.instance)
     rt.supervisor = sup
     await asyncio.to_thread(sup.start)

@@ -30,12 +30,21 @@ from fastapi import HTTPException
 from core.analysis.summary import summarise
 from core.tables import Table, load_table
 from service.server.live import LiveFrame, LiveStream
-from service.store import RecorderError, Session, SessionRecorder, SessionState, Store, provenance_for
+from service.store import (
+    RecorderError,
+    Session,
+    SessionRecorder,
+    SessionState,
+    Store,
+    provenance_for,
+)
+from service.store.base import MAX_PAGE
 
 if TYPE_CHECKING:
     from service.server.runtime import Runtime
 
-__all__ = ["GRACE_S", "SUMMARY_VERSION", "ActiveRecording", "attach", "detach", "end_invite_session", "fail",
+__all__ = ["GRACE_S", "SUMMARY_VERSION", "ActiveRecording", "arm_waiting_sessions", "attach", "detach",
+           "end_invite_session", "end_waiting_session", "fail",
            "invite_stream_ended", "invite_stream_started", "request_finish", "stop_all_recordings",
            "stream_provenance", "summarise_session"]
 
@@ -275,6 +284,39 @@ def end_invite_session(rt: Runtime, store: Store, active: ActiveRecording, reaso
     store.audit(actor="invite", action="stop", session_id=active.session_id, detail={"reason": reason[:200]})
     if store.get_session(active.session_id).n_frames:
         summarise_session(store, active.session_id, latency_ms=active.latency_ms)
+
+
+def end_waiting_session(rt: Runtime, store: Store, session_id: str, reason: str) -> bool:
+    """End a WAITING session that has no recorder in this process (a previous process left it
+    waiting): stopped, its sockets ended, summarised. False when it is not waiting, or when its
+    invite reconnected here meanwhile (a recorder holds it again)."""
+    if session_id in rt.recordings or store.get_session(session_id).state is not SessionState.WAITING:
+        return False
+    store.stop_session(session_id)
+    rt.grants.end_session(session_id, f"the session stopped: {reason}")
+    store.audit(actor="invite", action="stop", session_id=session_id, detail={"reason": reason[:200]})
+    if store.get_session(session_id).n_frames:
+        summarise_session(store, session_id)
+    return True
+
+
+def arm_waiting_sessions(rt: Runtime, store: Store, *, now: float) -> list[str]:
+    """At start-up: every session a previous process left WAITING ends at its ``resume_until``
+    (``now`` and the deadlines are Unix seconds; at once when already past) unless its invite
+    reconnects first. Returns their ids."""
+    loop = asyncio.get_running_loop()
+    waiting = store.list_sessions(state=SessionState.WAITING, limit=MAX_PAGE).items
+    for session in waiting:
+        delay = max(0.0, (session.resume_until if session.resume_until is not None else now) - now)
+        loop.call_later(delay, _end_waiting_safely, rt, store, session.id)
+    return [s.id for s in waiting]
+
+
+def _end_waiting_safely(rt: Runtime, store: Store, session_id: str) -> None:
+    try:
+        end_waiting_session(rt, store, session_id, f"the patient did not reconnect within {GRACE_S:g} s")
+    except Exception:  # a timer callback: log, never raise into the loop
+        log.exception("session %s: could not end it after the grace", session_id)
 
 
 async def stop_all_recordings(rt: Runtime, *, reason: str) -> None:

@@ -31,7 +31,13 @@ from service.server.sessions.models import (
     SessionPage,
     session_out,
 )
-from service.server.sessions.recording import attach, detach, stream_provenance, summarise_session
+from service.server.sessions.recording import (
+    attach,
+    detach,
+    end_waiting_session,
+    stream_provenance,
+    summarise_session,
+)
 from service.server.sessions.rules import (
     CREATED_BY,
     may_create_on,
@@ -139,6 +145,9 @@ def stop(session_id: str, rt: RuntimeDep,
     store = rt.store
     session = _readable(store, session_id, access)
     active = rt.recordings.pop(session_id, None)
+    if active is None and end_waiting_session(rt, store, session_id, "stopped by " + access.actor):
+        store.audit(actor=access.actor, action="stop", session_id=session_id, subject=session.subject)
+        return session_out(store.get_session(session_id))  # left waiting by a previous process
     if active is None:
         raise HTTPException(409, f"session {session_id} is not recording (state {session.state.value})")
     try:

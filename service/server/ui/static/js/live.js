@@ -442,8 +442,11 @@ function inviteDialog() {
   };
 }
 
-/** A patient ends their session: the connection closes, so the server ends and summarises it. */
+/** A patient ends their session: the page says so on the socket (`{"type": "finish"}`, sent before
+ * the close), so the server stops and summarises it at once; a bare close would only pause it for
+ * the resume grace (a network drop looks the same). */
 function finish() {
+  if (stream) stream.send(JSON.stringify({ type: "finish" }));
   stopAll();
   $("finish").hidden = true;
   state.streamState = "finished";
