@@ -158,14 +158,7 @@ def serve(store: SqliteStore) -> FastAPI:
 
 
 def test_a_waiting_session_survives_a_restart_until_its_deadline(store: SqliteStore) -> None:
-    with running(serve(store)) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
-        wait_ready(http)
-        sid, token = invited(http, store)
-        with patient(addr, token) as ws:
-            send(ws, 0.0)
-            frames(store, sid, 30, "the frames before the drop")
-        wait_for(lambda: state(store, sid) is SessionState.WAITING, 5.0, "the wait")
-    assert state(store, sid) is SessionState.WAITING  # the shutdown left it resumable
+    sid, token = left_waiting(store)  # the shutdown left it resumable
     with running(serve(store)) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
         wait_ready(http)
         assert state(store, sid) is SessionState.WAITING  # not marked interrupted at start-up
@@ -179,8 +172,8 @@ def test_a_waiting_session_survives_a_restart_until_its_deadline(store: SqliteSt
     assert len(t) == 60 and bool(np.all(np.diff(t) > 0))
 
 
-def left_waiting(store: SqliteStore) -> str:
-    """A session that a server, now stopped, left WAITING for its patient; its id."""
+def left_waiting(store: SqliteStore) -> tuple[str, str]:
+    """A session that a server, now stopped, left WAITING for its patient: (its id, the invite)."""
     with running(serve(store)) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
         wait_ready(http)
         sid, token = invited(http, store)
@@ -189,14 +182,14 @@ def left_waiting(store: SqliteStore) -> str:
             frames(store, sid, 30, "the frames before the drop")
         wait_for(lambda: state(store, sid) is SessionState.WAITING, 5.0, "the wait")
     assert state(store, sid) is SessionState.WAITING
-    return sid
+    return sid, token
 
 
 def test_a_waiting_session_past_its_deadline_at_start_up_is_stopped_and_summarised(
         store: SqliteStore, monkeypatch: pytest.MonkeyPatch) -> None:
     """The grace's timer died with the old process: the next start-up ends the session itself."""
     monkeypatch.setattr(recording, "GRACE_S", 1.0)
-    sid = left_waiting(store)
+    sid, _ = left_waiting(store)
     time.sleep(1.2)  # past the deadline
     with running(serve(store)) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
         wait_ready(http)
@@ -205,7 +198,7 @@ def test_a_waiting_session_past_its_deadline_at_start_up_is_stopped_and_summaris
 
 
 def test_a_session_left_waiting_by_a_previous_process_can_be_stopped(store: SqliteStore) -> None:
-    sid = left_waiting(store)
+    sid, _ = left_waiting(store)
     admin = store.create_api_key(name="admin", role=Role.ADMIN)[1]
     with running(serve(store)) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
         wait_ready(http)
