@@ -38,7 +38,6 @@ ring, this relies on x86-64's store order; the CRC also rejects a torn copy else
 from __future__ import annotations
 
 import atexit
-import enum
 import os
 import time
 import zlib
@@ -50,7 +49,14 @@ import cv2
 import numpy as np
 
 from service.frames import ImageFrame
-from service.shm.segments import Shm, check_instance, pid_alive, remove_stale_segment, shm_unlink
+from service.shm.segments import (
+    HandleState,
+    Shm,
+    pid_alive,
+    remove_stale_segment,
+    segment_name,
+    shm_unlink,
+)
 
 __all__ = [
     "DEFAULT_CAPACITY",
@@ -74,16 +80,12 @@ _RETRIES = 4
 _OWNED: set[str] = set()  # slots this process created and has not closed
 
 
-class SlotState(enum.Enum):
-    """Life of a slot handle: usable until ``close()``, which is final."""
-
-    OPEN = "open"
-    CLOSED = "closed"
+SlotState = HandleState  # the slot's handles: OPEN until close()
 
 
 def preview_name(instance: str) -> str:
     """The shared-memory name of an instance's preview slot, ``jointangles-<instance>-preview``."""
-    return f"jointangles-{check_instance(instance)}-preview"
+    return segment_name(instance, "preview")
 
 
 @dataclass(frozen=True, slots=True)

@@ -80,7 +80,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.frames import RotationFrame, StreamInfo
-from service.shm.segments import Shm, check_instance, pid_alive, remove_stale_segment, shm_unlink
+from service.shm.segments import (
+    HandleState,
+    Shm,
+    pid_alive,
+    remove_stale_segment,
+    segment_name,
+    shm_unlink,
+)
 
 __all__ = [
     "REASON_BYTES",
@@ -122,16 +129,12 @@ _SlotViews = tuple[Float32, Float32, Float32, Float32, memoryview]  # root, R, c
 _OWNED: set[str] = set()  # rings this process created and has not closed
 
 
-class RingState(enum.Enum):
-    """Life of a ring handle: usable until ``close()``, which is final."""
-
-    OPEN = "open"
-    CLOSED = "closed"
+RingState = HandleState  # the ring's handles: OPEN until close()
 
 
 def ring_name(instance: str) -> str:
     """The shared-memory name of an instance's ring, ``jointangles-<instance>-rotations``."""
-    return f"jointangles-{check_instance(instance)}-rotations"
+    return segment_name(instance, "rotations")
 
 
 @dataclass(frozen=True, slots=True)

@@ -8,6 +8,7 @@ number and their owner's pid in int64 words of their header; that is all this mo
 
 from __future__ import annotations
 
+import enum
 import importlib
 import mmap
 import os
@@ -16,8 +17,17 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["SHM_DIR", "Shm", "check_instance", "pid_alive", "remove_stale_segment", "shm_unlink",
-           "sweep_stale"]
+__all__ = [
+    "SHM_DIR",
+    "HandleState",
+    "Shm",
+    "check_instance",
+    "pid_alive",
+    "remove_stale_segment",
+    "segment_name",
+    "shm_unlink",
+    "sweep_stale",
+]
 
 #: Where Linux shows POSIX shared-memory segments as files.
 SHM_DIR = Path("/dev/shm")
@@ -26,6 +36,19 @@ _INSTANCE = re.compile(r"[a-z0-9](?:[a-z0-9-]{0,30}[a-z0-9])?")
 
 # shm_open/shm_unlink, as multiprocessing.shared_memory calls them (no public binding exists)
 _posixshmem: Any = importlib.import_module("_posixshmem")
+
+
+class HandleState(enum.Enum):
+    """Life of a handle on a segment (a ring's or a preview slot's): usable until ``close()``,
+    which is final."""
+
+    OPEN = "open"
+    CLOSED = "closed"
+
+
+def segment_name(instance: str, what: str) -> str:
+    """The shared-memory name of an instance's segment: ``jointangles-<instance>-<what>``."""
+    return f"jointangles-{check_instance(instance)}-{what}"
 
 
 def check_instance(instance: str) -> str:
