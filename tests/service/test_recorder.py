@@ -87,11 +87,18 @@ def test_frames_are_committed_in_time_and_close_stops_the_session(store: SqliteS
 
 def test_a_full_batch_is_committed_early_and_batches_are_bounded(store: SqliteStore) -> None:
     sid = recording_session(store)
-    rec = SessionRecorder(store, sid, flush_every_s=30.0, max_batch=5)
+    commits: list[int] = []
+    rec = SessionRecorder(store, sid, flush_every_s=30.0, max_batch=5,
+                          on_commit=lambda s: commits.append(s.committed))
     append_n(rec, np.random.default_rng(1), 12)
-    wait_for(lambda: rec.stats().committed >= 10, 2.0, "the early commits")
+    # The first full batch is committed long before the 30 s timer; how many frames it takes
+    # depends on when the commit thread wakes (5, or up to 12 when the appender got ahead, and
+    # then fewer than 5 may be left, which wait for the timer or close).
+    wait_for(lambda: rec.stats().committed >= 5, 2.0, "the early commit")
     rec.close()
-    assert rec.stats().committed == 12 and rec.stats().batches == 3
+    sizes = np.diff([0, *commits])
+    assert rec.stats().committed == 12 and rec.stats().batches == len(commits) >= 3
+    assert sizes.max() <= 5, f"batch sizes {sizes.tolist()}"
     assert store.read_series(sid).n == 12
 
 
