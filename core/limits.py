@@ -43,6 +43,7 @@ class JointLimits:
     title: str
     ranges: Mapping[str, tuple[float, float]]
     basis: Mapping[str, str]
+    anatomical_ranges: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     provenance: Mapping[str, str] = field(default_factory=dict)
     source_path: str = ""
 
@@ -53,6 +54,11 @@ class JointLimits:
         except KeyError:
             raise KeyError(f"joint limits {self.id!r} have no range for channel {channel!r}; "
                            f"they have {sorted(self.ranges)}") from None
+
+    def anatomical(self, channel: str) -> tuple[float, float]:
+        """The model's own ``(min, max)`` of ``channel`` before the file's margin (its
+        ``anatomical`` field; ``range`` where the file gives none). ``KeyError`` as ``range``."""
+        return self.anatomical_ranges.get(channel) or self.range(channel)
 
     def get(self, channel: str, default: tuple[float, float] | None = None) -> tuple[float, float] | None:
         """``range(channel)``, or ``default`` for a channel the file does not list."""
@@ -106,22 +112,32 @@ def parse_joint_limits(data: Any, *, doc: str = "joint limits", source_path: str
         raise chans.fail("expected at least one channel")
     ranges: dict[str, tuple[float, float]] = {}
     basis: dict[str, str] = {}
+    anatomical: dict[str, tuple[float, float]] = {}
     for name in chans.obj():
         entry = chans.child(name)
         if not _NAME.match(name):
             raise entry.fail("expected a channel name in lower case (letters, digits, '_'), "
                              f"got {name!r}")
-        entry.only({"range", "basis"})
-        lo, hi = entry.numbers("range", 2)
-        if not lo < hi:
-            raise entry.fail(f"expected min < max, got [{lo:g}, {hi:g}]", "range")
-        if lo < HALF_TURN[0] or hi > HALF_TURN[1]:
-            raise entry.fail(f"expected a range within [-180, 180] degrees, got [{lo:g}, {hi:g}]",
-                             "range")
+        entry.only({"range", "basis", "anatomical"})
+        lo, hi = _range(entry, "range", HALF_TURN)
         ranges[name] = (lo, hi)
         basis[name] = entry.text("basis")
+        if "anatomical" in entry.obj():
+            anatomical[name] = _range(entry, "anatomical", (lo, hi))
     return JointLimits(
         id=top.text("id"), version=top.text("version"), title=top.text("title"),
         ranges=MappingProxyType(ranges), basis=MappingProxyType(basis),
+        anatomical_ranges=MappingProxyType(anatomical),
         provenance=MappingProxyType(provenance), source_path=source_path,
     )
+
+
+def _range(entry: Field, key: str, within: tuple[float, float]) -> tuple[float, float]:
+    """``entry[key]`` as ``(min, max)`` with min < max, inside ``within`` (degrees)."""
+    lo, hi = entry.numbers(key, 2)
+    if not lo < hi:
+        raise entry.fail(f"expected min < max, got [{lo:g}, {hi:g}]", key)
+    if lo < within[0] or hi > within[1]:
+        raise entry.fail(f"expected a range within [{within[0]:g}, {within[1]:g}] degrees, "
+                         f"got [{lo:g}, {hi:g}]", key)
+    return lo, hi

@@ -1,0 +1,68 @@
+"""The offline fit: the same per-frame fit as a smoother over a whole recording.
+
+Offline work may use the future, so: the body's dimensions come from every frame at once; the
+causal fit runs forward and backward in time; each frame's two solutions are averaged and the
+frame is fitted once more with that average as its continuity prior.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from core.bodyfit.kinematics import rotvec_to_matrix
+from core.bodyfit.skeleton import BodyShape, estimate_shape
+from core.bodyfit.solver import FitSettings, Observation, Pose, _rotvec
+from core.bodyfit.tracker import BodyFitter, FitFrame
+from core.limits import JointLimits
+
+__all__ = ["fit_sequence"]
+
+
+def fit_sequence(t: ArrayLike, observations: Sequence[Observation | None], *,
+                 settings: FitSettings | None = None, shape: BodyShape | None = None,
+                 limits: JointLimits | None = None) -> list[FitFrame]:
+    """Fit every frame of a recording (``None`` where no person was found); ``t [T]`` seconds,
+    increasing. Returns one ``FitFrame`` per frame, invalid where the fit was not possible."""
+    times = np.asarray(t, dtype=np.float64)
+    if times.shape != (len(observations),):
+        raise ValueError(f"t: expected shape [{len(observations)}], got {list(times.shape)}")
+    seen = [o for o in observations if o is not None]
+    if shape is None and seen:
+        shape = estimate_shape(np.stack([o.world for o in seen]), np.stack([o.visibility for o in seen]))
+    if shape is None:
+        return [_missing(float(ti), "no body dimensions: too few usable frames") for ti in times]
+    forward = _causal(times, observations, settings, shape, limits)
+    backward = _causal(-times[::-1], observations[::-1], settings, shape, limits)[::-1]
+    final = BodyFitter(settings, shape=shape, limits=limits)
+    out: list[FitFrame] = []
+    for ti, obs, f, b in zip(times, observations, forward, backward, strict=True):
+        mean = _mean_pose(f.pose, b.pose)
+        if obs is None or mean is None:
+            out.append(f if f.valid else b if b.valid else _missing(float(ti), f.reason or "no person found"))
+            continue
+        final.seed(mean)
+        out.append(final.fit(float(ti), obs, prior=mean))
+    return out
+
+
+def _causal(t: np.ndarray, observations: Sequence[Observation | None], settings: FitSettings | None,
+            shape: BodyShape, limits: JointLimits | None) -> list[FitFrame]:
+    fitter = BodyFitter(settings, shape=shape, limits=limits)
+    out = []
+    for ti, obs in zip(t, observations, strict=True):
+        out.append(fitter.fit(float(ti), obs) if obs is not None else _missing(float(ti), "no person found"))
+    return out
+
+
+def _mean_pose(a: Pose | None, b: Pose | None) -> Pose | None:
+    if a is None or b is None:
+        return a or b
+    half = rotvec_to_matrix(0.5 * _rotvec(b.R_root @ a.R_root.T))
+    return Pose(R_root=half @ a.R_root, t_root=0.5 * (a.t_root + b.t_root), q=0.5 * (a.q + b.q))
+
+
+def _missing(t: float, reason: str) -> FitFrame:
+    return BodyFitter.missing(t, reason)

@@ -1,0 +1,196 @@
+"""The causal body-model fit: one ``BodyFitter`` per person stream, one ``fit`` per frame.
+
+Each frame is fitted by a few damped Gauss-Newton steps warm-started from the previous frame's
+solution, which is also the continuity prior, so the fit is causal and live. The body's
+dimensions come from the world landmarks seen so far (medians, re-estimated every
+``shape_every`` frames over at most ``shape_window`` frames) unless a ``BodyShape`` is given.
+The first frame, and any frame after the person was lost, starts from the landmark rig's
+rotations (``core.rig.landmark_rig``) and iterates longer.
+
+Output rotations are seg2world in the *rig world* (X toward the camera, Y up, Z toward the
+image's left; ``core.rig.landmark_rig``), the root in metres in the same axes (camera at the
+origin), so the frames read exactly like the rig's with the table's geometric definitions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from core.bodyfit.kinematics import Kinematics
+from core.bodyfit.skeleton import DOFS, PARENT, SEGMENTS, BodyShape, estimate_shape
+from core.bodyfit.solver import Camera, FitSettings, Observation, Pose, Prior, solve
+from core.limits import JointLimits
+from core.rig.landmark_rig import LANDMARKS, RIG_FROM_MEDIAPIPE, rig_rotations
+
+__all__ = ["BodyFitter", "FitFrame", "initial_pose", "observation"]
+
+Float = NDArray[np.float64]
+_TORSO = [LANDMARKS.index(n) for n in ("left_hip", "right_hip", "left_shoulder", "right_shoulder")]
+
+
+@dataclass(frozen=True, slots=True)
+class FitFrame:
+    """One fitted frame: ``R [12, 3, 3]`` seg2world and ``root [3]`` (m) in the rig world,
+    the pose itself (camera frame), its cost per residual and whether it is usable."""
+
+    t: float
+    R: Float
+    root: Float
+    pose: Pose | None
+    cost: float
+    valid: bool
+    reason: str = ""
+
+
+def observation(image: ArrayLike, world: ArrayLike, visibility: ArrayLike, image_size: tuple[int, int],
+                camera: Camera | None = None, focal_factor: float = 0.9) -> Observation:
+    """Validate one frame of landmarks: ``image [33, >=2]`` pixels, ``world [33, >=3]`` metres,
+    ``visibility [33]``, ``image_size (width, height)`` pixels."""
+    n = len(LANDMARKS)
+    img = np.asarray(image, dtype=np.float64)
+    wld = np.asarray(world, dtype=np.float64)
+    vis = np.asarray(visibility, dtype=np.float64)
+    if img.ndim != 2 or img.shape[0] != n or img.shape[1] < 2:
+        raise ValueError(f"image landmarks: expected shape [{n}, 2], got {list(img.shape)}")
+    if wld.ndim != 2 or wld.shape[0] != n or wld.shape[1] < 3:
+        raise ValueError(f"world landmarks: expected shape [{n}, 3], got {list(wld.shape)}")
+    if vis.shape != (n,):
+        raise ValueError(f"visibility: expected shape [{n}], got {list(vis.shape)}")
+    w, h = int(image_size[0]), int(image_size[1])
+    cam = camera or Camera.default(w, h, focal_factor)
+    return Observation(image=img[:, :2], world=wld[:, :3], visibility=vis, camera=cam,
+                       image_side=float(max(w, h)))
+
+
+def initial_pose(obs: Observation, shape: BodyShape) -> Pose | None:
+    """A starting pose from the landmark rig's rotations and the torso's apparent size."""
+    R_rig = rig_rotations(obs.world)
+    if not np.isfinite(R_rig).all():
+        return None
+    R_cam = RIG_FROM_MEDIAPIPE.T @ R_rig  # rig world -> camera axes
+    q = np.zeros(len(DOFS))
+    for s in range(1, len(SEGMENTS)):
+        local = R_cam[PARENT[s]].T @ R_cam[s]
+        zxy = _zxy(local)
+        for k, d in enumerate(DOFS):
+            if d.segment == s:
+                q[k] = zxy[{2: 0, 0: 1, 1: 2}[d.axis]]
+    q[[k for k, d in enumerate(DOFS) if d.channel.startswith("lumbar_")]] = 0.0
+    px = obs.image[_TORSO]
+    if not np.isfinite(px).all():
+        return None
+    hips, shoulders = px[:2].mean(axis=0), px[2:].mean(axis=0)
+    torso_px = float(np.linalg.norm(shoulders - hips))
+    z = obs.camera.f * shape.trunk / max(torso_px, 1.0)
+    cam = obs.camera
+    t = np.array([(hips[0] - cam.cx) * z / cam.f, (hips[1] - cam.cy) * z / cam.f, z])
+    return Pose(R_root=R_cam[0], t_root=t, q=q)
+
+
+def _zxy(R: Float) -> tuple[float, float, float]:
+    """Body-fixed Z, X, Y Euler angles (rad) of ``R = Rz(a) Rx(b) Ry(c)``."""
+    b = math.asin(max(-1.0, min(1.0, R[2, 1])))
+    a = math.atan2(-R[0, 1], R[1, 1])
+    c = math.atan2(-R[2, 0], R[2, 2])
+    return a, b, c
+
+
+class BodyFitter:
+    """The causal fit for one person (see module docstring); not thread-safe."""
+
+    def __init__(self, settings: FitSettings | None = None, *, shape: BodyShape | None = None,
+                 limits: JointLimits | None = None, shape_every: int = 15, shape_window: int = 900,
+                 max_cost: float = 25.0) -> None:
+        self.settings = settings or FitSettings()
+        self._fixed_shape = shape
+        self._limits = limits
+        self._shape_every, self._window, self._max_cost = shape_every, shape_window, max_cost
+        self._world: list[Float] = []
+        self._vis: list[Float] = []
+        self._kin: Kinematics | None = Kinematics(shape) if shape is not None else None
+        self._last: Pose | None = None
+        self._last_t: float | None = None
+        self._prev: Pose | None = None
+        self._prev_t: float | None = None
+        self.velocity_gain = 0.8
+        self._frames = 0
+
+    @property
+    def shape(self) -> BodyShape | None:
+        return self._kin.shape if self._kin is not None else None
+
+    def reset(self) -> None:
+        """Forget the previous pose (a new person, or a cut)."""
+        self._last, self._last_t = None, None
+        self._prev, self._prev_t = None, None
+
+    def fit(self, t: float, obs: Observation, *, prior: Pose | None = None) -> FitFrame:
+        """Fit frame ``obs`` at time ``t`` (s). ``prior`` replaces the previous frame's pose as the
+        continuity prior (the offline smoother's trajectory)."""
+        self._update_shape(obs)
+        if self._kin is None:
+            return self._missing(t, "body dimensions not yet known")
+        dt = 1 / 30 if self._last_t is None else max(abs(t - self._last_t), 1e-3)
+        start = self._last
+        iterations = self.settings.iterations
+        if start is None or (self._last_t is not None and abs(t - self._last_t) > 0.5):
+            start = initial_pose(obs, self._kin.shape)
+            iterations = self.settings.first_iterations
+            if start is None:
+                return self._missing(t, "no usable torso landmarks")
+        pri = prior if prior is not None else self._predicted(t)
+        pose, posed, cost = solve(self._kin, obs, start, settings=self.settings,
+                                  prior=None if pri is None else Prior(pri, dt),
+                                  iterations=iterations, limits=self._limits)
+        per = cost / max(1, int(np.count_nonzero(obs.visibility >= self.settings.min_visibility)))
+        if not (np.isfinite(posed.R).all() and per < self._max_cost):
+            self.reset()
+            return self._missing(t, f"the fit did not converge (cost {per:.1f} per landmark)")
+        self._prev, self._prev_t = (self._last, self._last_t) if self._last is not None else (None, None)
+        self._last, self._last_t = pose, t
+        R = RIG_FROM_MEDIAPIPE @ posed.R
+        root = RIG_FROM_MEDIAPIPE @ posed.origin[0]
+        return FitFrame(t=t, R=R, root=root, pose=pose, cost=per, valid=True)
+
+    def _predicted(self, t: float) -> Pose | None:
+        """The previous pose moved on at the last frame's velocity (damped by ``velocity_gain``)
+        to ``t``: the continuity prior."""
+        last, prev = self._last, self._prev
+        if last is None or prev is None or self._last_t is None or self._prev_t is None:
+            return last
+        gain = self.velocity_gain * (t - self._last_t) / max(self._last_t - self._prev_t, 1e-3)
+        return Pose(R_root=last.R_root, t_root=last.t_root + gain * (last.t_root - prev.t_root),
+                    q=last.q + gain * (last.q - prev.q))
+
+    def seed(self, pose: Pose) -> None:
+        """Start the next frame from ``pose`` (a few steps, not a restart from the rig)."""
+        self._last = pose
+        self._prev = None
+
+    @staticmethod
+    def missing(t: float, reason: str) -> FitFrame:
+        """An unusable frame at ``t`` with ``reason``."""
+        nan = np.full((len(SEGMENTS), 3, 3), np.nan)
+        return FitFrame(t=t, R=nan, root=np.full(3, np.nan), pose=None, cost=math.inf, valid=False,
+                        reason=reason)
+
+    def _missing(self, t: float, reason: str) -> FitFrame:
+        return self.missing(t, reason)
+
+    def _update_shape(self, obs: Observation) -> None:
+        if self._fixed_shape is not None:
+            return
+        self._world.append(obs.world)
+        self._vis.append(obs.visibility)
+        if len(self._world) > self._window:
+            del self._world[0], self._vis[0]
+        self._frames += 1
+        if self._kin is not None and self._frames % self._shape_every:
+            return
+        shape = estimate_shape(np.stack(self._world), np.stack(self._vis))
+        if shape is not None and (self._kin is None or shape != self._kin.shape):
+            self._kin = Kinematics(shape)
