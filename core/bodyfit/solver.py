@@ -235,7 +235,8 @@ def solve(kin: Kinematics, obs: Observation, start: Pose, *, settings: FitSettin
     for _ in range(iterations):
         H = J.T @ J
         g = J.T @ r
-        step = np.asarray(np.linalg.solve(H + lam * (np.diag(np.diag(H)) + np.eye(N_DOF)), -g), dtype=np.float64)
+        damped = H + lam * (np.diag(np.diag(H)) + np.eye(N_DOF))
+        step = np.asarray(np.linalg.solve(damped, -g), dtype=np.float64)
         trial = Pose(R_root=rotvec_to_matrix(step[:3]) @ pose.R_root, t_root=pose.t_root + step[3:6],
                      q=pose.q + step[6:])
         trial_posed = kin.pose(trial.R_root, trial.t_root, trial.q)
