@@ -59,7 +59,8 @@ def parser() -> argparse.ArgumentParser:
                      help="'demo' (bundled clip), a camera index or /dev/video*, a file, an rtsp/http "
                           "URL, or replay:REC.npz (default: demo)")
     run.add_argument("--estimator", default=DEFAULT_ESTIMATOR,
-                     help="'mediapipe' (default, CPU) or 'onnx:MANIFEST.json'")
+                     help="'mediapipe' (default: full model + body-model fit, CPU), "
+                          "'mediapipe:lite|full|heavy[:rig]' or 'onnx:MANIFEST.json'")
     run.add_argument("--no-loop", action="store_true", help="stop at the end of a file or replay")
     run.add_argument("--table", help="calibration table of a replay (default: the recording's)")
     run.add_argument("--seconds", type=float, help="stop after this many seconds (default: Ctrl-C)")
@@ -68,7 +69,10 @@ def parser() -> argparse.ArgumentParser:
     proc.add_argument("--out", type=Path, required=True, help="angles: .mot (OpenSim) or .csv")
     proc.add_argument("--keypoints", type=Path, help="also write the raw estimator output (.npz recording)")
     proc.add_argument("--estimator", default=DEFAULT_ESTIMATOR,
-                      help="'mediapipe' (default, CPU) or 'onnx:MANIFEST.json'")
+                      help="'mediapipe' (default: full model + body-model fit, CPU), "
+                           "'mediapipe:lite|full|heavy[:rig]' or 'onnx:MANIFEST.json'")
+    proc.add_argument("--mode", choices=("offline", "live"), default="offline",
+                      help="the body-model fit over the whole recording (default) or causal, as live")
     proc.add_argument("--table", help="calibration table (default: the estimator's own)")
     proc.add_argument("--filter", choices=("butterworth", "one_euro", "none"), default="butterworth")
     proc.add_argument("--cutoff-hz", "--cutoff", dest="cutoff", type=float, default=6.0,
@@ -86,7 +90,7 @@ def _process(args: argparse.Namespace) -> None:
     estimator = create_estimator(args.estimator)
     try:
         result = process_file(args.video, estimator, table=args.table, max_frames=args.max_frames,
-                              filter=FilterSpec(kind=args.filter, cutoff_hz=args.cutoff))
+                              filter=FilterSpec(kind=args.filter, cutoff_hz=args.cutoff), mode=args.mode)
     finally:
         estimator.close()
     series = result.series

@@ -239,10 +239,13 @@ def solve(kin: Kinematics, obs: Observation, start: Pose, *, settings: FitSettin
         step = np.asarray(np.linalg.solve(damped, -g), dtype=np.float64)
         trial = Pose(R_root=rotvec_to_matrix(step[:3]) @ pose.R_root, t_root=pose.t_root + step[3:6],
                      q=pose.q + step[6:])
-        trial_posed = kin.pose(trial.R_root, trial.t_root, trial.q)
-        r2, J2 = terms.evaluate(trial_posed, trial)
-        cost2 = float(r2 @ r2)
-        if cost2 < cost:
+        if not np.isfinite(step).all():
+            break
+        with np.errstate(all="ignore"):  # a wild trial step is simply rejected below
+            trial_posed = kin.pose(trial.R_root, trial.t_root, trial.q)
+            r2, J2 = terms.evaluate(trial_posed, trial)
+            cost2 = float(r2 @ r2)
+        if np.isfinite(cost2) and cost2 < cost:
             pose, posed, r, J, cost = trial, trial_posed, r2, J2, cost2
             lam = max(lam / 3.0, 1e-6)
         else:
