@@ -55,7 +55,8 @@ def squat(phase: float) -> tuple[np.ndarray, float, float]:
 
 def walk(phase: float) -> tuple[np.ndarray, float, float]:
     s = math.sin(2 * math.pi * phase)
-    swing_r, swing_l = max(0.0, math.sin(2 * math.pi * phase + 0.6)), max(0.0, -math.sin(2 * math.pi * phase + 0.6))
+    lead = math.sin(2 * math.pi * phase + 0.6)
+    swing_r, swing_l = max(0.0, lead), max(0.0, -lead)
     q = _q(hip_flexion_r=5 + 25 * s, hip_flexion_l=5 - 25 * s, knee_angle_r=8 + 55 * swing_r,
            knee_angle_l=8 + 55 * swing_l, ankle_angle_r=-5 + 10 * s, ankle_angle_l=-5 - 10 * s,
            arm_flex_r=-20 * s, arm_flex_l=20 * s, elbow_flex_r=30 - 15 * s, elbow_flex_l=30 + 15 * s)
@@ -136,13 +137,14 @@ def _naive(world: np.ndarray) -> np.ndarray:
 def test_the_live_fit_recovers_knee_and_hip_flexion_where_the_naive_formulas_do_not(motion, view_deg) -> None:  # type: ignore[no-untyped-def]
     images, worlds, truth, t = scene(motion, view_deg, seed=int(view_deg))
     fitter, vis = BodyFitter(), _visibility()
-    fits = [fitter.fit(float(ti), observation(img, wld, vis, (W, H))) for ti, img, wld in zip(t, images, worlds)]
+    fits = [fitter.fit(float(ti), observation(img, wld, vis, (W, H)))
+            for ti, img, wld in zip(t, images, worlds, strict=True)]
     assert all(f.valid for f in fits[1:]), [f.reason for f in fits if not f.valid][:3]
     got = _angles_through_table(np.stack([f.R for f in fits]), np.stack([f.root for f in fits]), t)
     skip = int(2 * FPS)  # the first two seconds: the dimensions are still being learnt
     mae = np.nanmean(np.abs(got[skip:] - truth[skip:]), axis=0)
     naive = np.nanmean(np.abs(_naive(worlds)[skip:] - truth[skip:]), axis=0)
-    report = {c: (round(float(a), 1), round(float(b), 1)) for c, a, b in zip(CHANNELS, mae, naive)}
+    report = {c: (round(float(a), 1), round(float(b), 1)) for c, a, b in zip(CHANNELS, mae, naive, strict=True)}
     legs = [i for i, c in enumerate(CHANNELS) if not c.startswith("elbow")]
     arms = [i for i, c in enumerate(CHANNELS) if c.startswith("elbow")]
     assert (mae[legs] <= 5.0).all(), f"knee/hip MAE above 5 deg (fit, naive): {report}"
@@ -153,9 +155,9 @@ def test_the_live_fit_recovers_knee_and_hip_flexion_where_the_naive_formulas_do_
 def test_the_offline_fit_is_at_least_as_good_as_the_live_fit() -> None:
     images, worlds, truth, t = scene(squat, 60.0, seed=7)
     vis = _visibility()
-    obs = [observation(img, wld, vis, (W, H)) for img, wld in zip(images, worlds)]
+    obs = [observation(img, wld, vis, (W, H)) for img, wld in zip(images, worlds, strict=True)]
     live = BodyFitter()
-    live_fits = [live.fit(float(ti), o) for ti, o in zip(t, obs)]
+    live_fits = [live.fit(float(ti), o) for ti, o in zip(t, obs, strict=True)]
     offline_fits = fit_sequence(t, obs)
     errs = []
     for fits in (live_fits, offline_fits):
@@ -167,7 +169,7 @@ def test_the_offline_fit_is_at_least_as_good_as_the_live_fit() -> None:
 def test_the_fit_estimates_the_body_dimensions_from_the_world_landmarks() -> None:
     images, worlds, _, t = scene(walk, 30.0, seed=3)
     fitter, vis = BodyFitter(), _visibility()
-    for ti, img, wld in zip(t, images, worlds):
+    for ti, img, wld in zip(t, images, worlds, strict=True):
         fitter.fit(float(ti), observation(img, wld, vis, (W, H)))
     shape = fitter.shape
     assert shape is not None
@@ -178,7 +180,8 @@ def test_the_fit_estimates_the_body_dimensions_from_the_world_landmarks() -> Non
 def test_the_analytic_jacobian_matches_finite_differences() -> None:
     rng = np.random.default_rng(0)
     kin = Kinematics(TRUE_SHAPE)
-    R0, t0, q0 = rotvec_to_matrix(rng.normal(size=3)), np.array([0.1, 0.2, 3.0]), rng.normal(size=len(DOFS)) * 0.5
+    R0, t0 = rotvec_to_matrix(rng.normal(size=3)), np.array([0.1, 0.2, 3.0])
+    q0 = rng.normal(size=len(DOFS)) * 0.5
     base = kin.pose(R0, t0, q0)
     eps = 1e-6
     for k in range(N_DOF):
