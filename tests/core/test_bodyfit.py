@@ -144,7 +144,8 @@ def test_the_live_fit_recovers_knee_and_hip_flexion_where_the_naive_formulas_do_
     skip = int(2 * FPS)  # the first two seconds: the dimensions are still being learnt
     mae = np.nanmean(np.abs(got[skip:] - truth[skip:]), axis=0)
     naive = np.nanmean(np.abs(_naive(worlds)[skip:] - truth[skip:]), axis=0)
-    report = {c: (round(float(a), 1), round(float(b), 1)) for c, a, b in zip(CHANNELS, mae, naive, strict=True)}
+    report = {c: (round(float(a), 1), round(float(b), 1))
+              for c, a, b in zip(CHANNELS, mae, naive, strict=True)}
     legs = [i for i, c in enumerate(CHANNELS) if not c.startswith("elbow")]
     arms = [i for i, c in enumerate(CHANNELS) if c.startswith("elbow")]
     assert (mae[legs] <= 5.0).all(), f"knee/hip MAE above 5 deg (fit, naive): {report}"
