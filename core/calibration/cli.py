@@ -10,7 +10,10 @@
 
 ``fit`` fits the production table on every subject; with ``--loso`` it also runs the
 leave-one-subject-out evaluation, writes its held-out metrics into the table (provenance and
-each channel's ``heldout``; status ``validated``) and the reports beside the table. ``evaluate``
+each channel's ``heldout``) and the reports beside the table, and judges every clinical channel
+by the held-out thresholds (``core.calibration.thresholds``; ``--max-mae``, ``--min-r``): a
+failing channel is demoted to informational, and the table is ``validated`` only when at least
+one channel passes (else ``uncalibrated``); the console lists each verdict with its reason. ``evaluate``
 and ``compare`` write ``report.md`` and ``report*.csv`` to ``--report-dir``, or print the
 Markdown. The manifest format is ``core.calibration.trials``'; ``--skeleton`` takes a shipped body model
 (``SOMA``), a shipped skeleton file name (``soma``) or a skeleton ``.json`` path.
@@ -23,11 +26,13 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from core.calibration.fitting import FitSettings, fit_table, write_table
+from core.calibration.thresholds import DEFAULT_THRESHOLDS, ValidationThresholds
 from core.calibration.trials import Trial, TrialError, check_segments, load_manifest, load_trials
 from core.calibration.validation import (
     Comparison,
@@ -99,6 +104,12 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--dataset", default="", help="provenance: the dataset the trials come from")
     f.add_argument("--loso", action="store_true",
                    help="also evaluate leave-one-subject-out and store the held-out metrics")
+    f.add_argument("--max-mae", type=float, metavar="DEG",
+                   help=f"with --loso: largest held-out MAE of a clinical channel, degrees "
+                        f"(default {DEFAULT_THRESHOLDS.max_mae_deg:g})")
+    f.add_argument("--min-r", type=float, metavar="R",
+                   help=f"with --loso: smallest held-out r of a clinical channel "
+                        f"(default {DEFAULT_THRESHOLDS.min_r:g})")
     e = sub.add_parser("evaluate", help="held-out (--loso) or fixed-table (--table) accuracy")
     common(e)
     e.add_argument("--loso", action="store_true", help="leave-one-subject-out fit and score")
@@ -175,26 +186,66 @@ def _headline(ev: Evaluation) -> str:
             f"r {ev.matched.r:.3f}")
 
 
+def _thresholds(args: argparse.Namespace) -> ValidationThresholds:
+    if not args.loso and (args.max_mae is not None or args.min_r is not None):
+        raise ValueError("fit: --max-mae and --min-r judge the held-out evaluation: add --loso")
+    d = DEFAULT_THRESHOLDS
+    try:
+        return replace(d, max_mae_deg=d.max_mae_deg if args.max_mae is None else args.max_mae,
+                       min_r=d.min_r if args.min_r is None else args.min_r)
+    except ValueError as exc:
+        raise ValueError(f"fit: --max-mae / --min-r: {exc}") from None
+
+
+def _numbers(heldout: Mapping[str, Any]) -> str:
+    mae = f"MAE {heldout['mae_deg']:.2f} deg" if "mae_deg" in heldout else "no MAE"
+    return f"{mae}, r {heldout['r']:.3f}" if "r" in heldout else f"{mae}, r undefined"
+
+
+def _acceptance_lines(document: Mapping[str, Any], heldout: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The console's verdicts: thresholds, one line per clinical output channel, the status."""
+    record = document["provenance"]["acceptance"]
+    thresholds = ValidationThresholds.from_mapping(record["thresholds"])
+    lines = [f"held-out thresholds: {thresholds.describe()}; evaluation {record['evaluation']}"]
+    demoted = set(record["demoted"])
+    for out, verdict in record["channels"].items():
+        if verdict["pass"]:
+            lines.append(f"  pass  {out:<22} {_numbers(heldout.get(out, {}))}")
+        else:
+            lines.append(f"  FAIL  {out:<22} {'; '.join(verdict['reasons'])} -> "
+                         f"{verdict['channel']} demoted to informational")
+    if document["status"] == "validated":
+        lines.append(f"status validated: {len(record['clinical'])} clinical channel(s) pass, "
+                     f"{len(demoted)} demoted to informational")
+    else:
+        lines.append(f"NOT VALIDATED: {record['reason']}; the table is written as "
+                     f"{document['status']!r} and is not clinical")
+    return lines
+
+
 def run_fit(args: argparse.Namespace, clock: Clock | None) -> None:
     skeleton = _skeleton(args, required=True)
     assert skeleton is not None
+    thresholds = _thresholds(args)
     trials = _trials(args, skeleton)
     ev = _loso(args, trials, skeleton, clock) if args.loso else None
     provenance: dict[str, Any] = {"dataset": args.dataset} if args.dataset else {}
-    if ev is not None:  # fit_table: 'validated' exactly when validation and metrics are given
+    if ev is not None:  # fit_table judges the channels and sets the status (fitting.acceptance)
         provenance |= {"validation": ev.validation_text(), "metrics": ev.metrics_for_provenance()}
+    heldout = None if ev is None else ev.heldout_for_channels()
     result = fit_table(trials, skeleton, template=args.template, settings=_settings(args),
                        table_id=args.id or args.out.stem, version=args.version, title=args.title,
-                       estimator=args.estimator, provenance=provenance or None,
-                       heldout=None if ev is None else ev.heldout_for_channels())
+                       estimator=args.estimator, provenance=provenance or None, heldout=heldout,
+                       thresholds=thresholds)
     table = result.table
     write_table(args.out, result.document)
     print(f"wrote {args.out} ({table.id} v{table.version}, {table.status}, {len(table.channels)} channels, "
           f"fitted on {len(trials)} trials of {len({t.spec.subject for t in trials})} subjects)")
-    if ev is not None:
+    if ev is not None and heldout is not None:
         title = args.title or f"Held-out (LOSO) accuracy of {table.id}"
         paths = _write_reports(args.report_dir or args.out.parent, f"{args.out.stem}.loso", ev, title)
         print(_headline(ev))
+        print("\n".join(_acceptance_lines(result.document, heldout)))
         print("reports: " + ", ".join(str(p) for p in paths))
 
 

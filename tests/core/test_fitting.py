@@ -25,6 +25,7 @@ from core.calibration.fitting import (
     write_table,
 )
 from core.calibration.synthetic_dataset import make_synthetic_dataset
+from core.calibration.thresholds import ValidationThresholds
 from core.calibration.trials import Trial, load_trials, reference_at
 from core.extractor import extract_batch, joint_components
 from core.filters import FilterSpec
@@ -248,25 +249,34 @@ def test_written_document_loads_and_round_trips(cohort: tuple[Any, list[Trial]],
 
 
 def test_status_is_validated_only_with_heldout_results(cohort: tuple[Any, list[Trial]]) -> None:
+    """Held-out results that pass the thresholds (here a lowered min_r, so that the regime
+    follows a moderate mean r) validate; channels without a held-out score are demoted; without
+    the stated metrics the table stays uncalibrated (core/calibration/thresholds.py)."""
     ds, trials = cohort
     few = [t for t in trials if t.spec.subject in ("S01", "S02")]
     heldout = {"knee_angle_r": {"mae_deg": 1.0, "cmae_deg": 0.8, "r": 0.99},
                "knee_angle_l": {"mae_deg": 1.1, "cmae_deg": 0.9, "r": 0.5, "r_unreliable": True}}
-    prov = {"validation": "LOSO over 2 subjects", "metrics": {"mae_deg": 1.05}, "dataset": "synthetic"}
-    res = fit_table(few, ds.skeleton, table_id="v", settings=FitSettings(align=False, search_frames=3000),
-                    provenance=prov, heldout=heldout)
+    prov = {"validation": "LOSO over 3 subjects", "metrics": {"mae_deg": 1.05, "subjects": 3},
+            "dataset": "synthetic"}
+    settings = FitSettings(align=False, search_frames=3000)
+    res = fit_table(few, ds.skeleton, table_id="v", settings=settings, provenance=prov, heldout=heldout,
+                    thresholds=ValidationThresholds(min_r=0.5))
     assert res.table.status == "validated" and res.table.is_clinical
     knee = next(j for j in res.table.joints if j.name == "knee")
     ch = next(c for c in knee.channels if c.name == "knee_angle")
+    assert ch.role == "clinical"
     assert ch.heldout["l"]["r_unreliable"] == 1.0 and ch.heldout["r"]["mae_deg"] == 1.0
     assert ch.regime == "moderate"  # from the mean held-out r, 0.745
     announced = {c.name: c for c in res.table.channels}
     assert announced["knee_angle_r"].heldout_mae_deg == 1.0 and announced["knee_angle_r"].clinical
-    assert res.document["provenance"]["validation"] == "LOSO over 2 subjects"
+    assert not announced["hip_flexion_r"].clinical and announced["hip_flexion_r"].role == "informational"
+    assert res.document["provenance"]["validation"] == "LOSO over 3 subjects"
+    assert res.document["provenance"]["acceptance"]["clinical"] == ["knee_angle"]
+    strict = fit_table(few, ds.skeleton, table_id="v", settings=settings, provenance=prov, heldout=heldout)
+    assert strict.table.status == "uncalibrated"  # r 0.5 < 0.8 on the left: no channel passes
     partial = dict(prov)
     del partial["metrics"]
-    res2 = fit_table(few, ds.skeleton, table_id="v", settings=FitSettings(align=False, search_frames=3000),
-                     provenance=partial)
+    res2 = fit_table(few, ds.skeleton, table_id="v", settings=settings, provenance=partial)
     assert res2.table.status == "uncalibrated"
 
 

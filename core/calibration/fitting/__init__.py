@@ -59,8 +59,9 @@ file. No clock: the caller passes the date in ``provenance``.
 
 Modules: ``settings`` (``FitSettings``), ``motions`` (joint motions and components), ``ridge``
 (phase 3's regression and its penalty), ``axis_search`` and ``joint_fit`` (phases 1-3 per joint),
-``assembly`` (``fit_table``), ``document`` (the table JSON, ``write_table``), ``alignment``
-(``align_trial``).
+``assembly`` (``fit_table``), ``acceptance`` (the held-out thresholds of
+``core.calibration.thresholds`` applied: demotion, status), ``document`` (the table JSON,
+``write_table``), ``alignment`` (``align_trial``).
 """
 
 from __future__ import annotations

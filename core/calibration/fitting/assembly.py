@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from core.calibration.fitting.acceptance import accept
 from core.calibration.fitting.document import (
     _channel_doc,
     _document,
@@ -30,6 +31,7 @@ from core.calibration.fitting.motions import (
     map_joints,
 )
 from core.calibration.fitting.settings import FitSettings
+from core.calibration.thresholds import DEFAULT_THRESHOLDS, ValidationThresholds
 from core.calibration.trials import ALIGN_COORDINATES, Trial, find_shift, reference_at
 from core.pelvis import PelvisSpec, relative_yaw_deg_array, travel_velocity_series
 from core.rotations import (
@@ -243,17 +245,22 @@ def fit_table(
     title: str = "",
     estimator: str = "",
     provenance: Mapping[str, Any] | None = None,
-    heldout: Mapping[str, Mapping[str, float]] | None = None,
+    heldout: Mapping[str, Mapping[str, float | bool]] | None = None,
+    thresholds: ValidationThresholds = DEFAULT_THRESHOLDS,
     clock: Callable[[], float] | None = None,
 ) -> FitResult:
     """Fit a calibration table for ``skeleton`` to the trials' reference angles (three phases).
 
     ``provenance`` is merged into the document's (``dataset``, ``date``, ...; the date is
-    the caller's: core reads no clock). The status is ``validated`` only when it holds
-    ``validation`` and ``metrics`` (held-out results), else ``uncalibrated``. ``heldout``:
-    optional per output channel (``knee_angle_r``) held-out metrics (``mae_deg``, ``cmae_deg``,
-    ``r``, ``rmse_deg``, ``r_unreliable``), written to the channels; a clinical channel's
-    regime then follows its mean held-out r (>= 0.8 strong, >= 0.6 moderate, else limited).
+    the caller's: core reads no clock). ``heldout``: optional per output channel
+    (``knee_angle_r``) held-out metrics (``mae_deg``, ``cmae_deg``, ``r``, ``rmse_deg``,
+    ``r_unreliable``: ``Evaluation.heldout_for_channels``), written to the
+    channels; a clinical channel's regime then follows its mean held-out r (>= 0.8 strong,
+    >= 0.6 moderate, else limited). Each clinical channel is judged by ``thresholds``
+    (``fitting.acceptance``): one failing on any side is demoted to informational. The status
+    is ``validated`` only when the provenance holds ``validation`` and ``metrics`` (with
+    ``metrics.subjects`` >= ``thresholds.min_subjects``) and at least one channel passes, else
+    ``uncalibrated``; ``provenance.acceptance`` records the thresholds and every verdict.
     ``clock`` (e.g. ``time.perf_counter``): phase timings in ``diagnostics["timings_s"]``.
     Raises ``ValueError`` for no trials, a trial lacking a segment (naming both), or nothing
     to fit.
@@ -313,9 +320,10 @@ def fit_table(
     if not joint_docs:
         raise ValueError(f"fit_table: no channel of template {tmpl.id!r} has a reference coordinate "
                          f"in every trial (skipped: {[s['channel'] for s in skipped]})")
-    document = _document(tmpl, skeleton, joint_docs, trials, subjects, shifts, settings, skipped,
+    judged = accept(joint_docs, heldout, provenance, thresholds)
+    document = _document(tmpl, skeleton, judged.joints, trials, subjects, shifts, settings, skipped,
                          table_id=table_id, version=version, title=title, estimator=estimator,
-                         provenance=provenance)
+                         provenance=provenance, status=judged.status, acceptance=judged.record)
     table = parse_table(document, doc=table_id, skeleton=skeleton)
     timer("document")
     diagnostics: dict[str, Any] = {"channels": chan_diag, "joints": joint_diag, "skipped": skipped,

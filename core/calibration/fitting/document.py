@@ -124,9 +124,11 @@ def _joint_doc(joint: JointSpec, axes: tuple[Float, Float, Float],
 def _document(tmpl: Table, skeleton: Skeleton, joints: list[dict[str, Any]], trials: Sequence[Trial],
               subjects: Sequence[str], shifts: Mapping[str, float], settings: FitSettings,
               skipped: list[dict[str, Any]], *, table_id: str, version: str, title: str,
-              estimator: str, provenance: Mapping[str, Any] | None) -> dict[str, Any]:
+              estimator: str, provenance: Mapping[str, Any] | None, status: str = "uncalibrated",
+              acceptance: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The table document; ``status`` and ``acceptance`` (``provenance.acceptance``) come from
+    ``acceptance.accept``, after the caller's ``provenance`` (which cannot override them)."""
     given = dict(provenance or {})
-    validated = "validation" in given and "metrics" in given
     values = np.array(list(shifts.values()))
     prov: dict[str, Any] = {
         "source": (f"fitted by jointangles core.calibration.fitting (three-phase calibration, "
@@ -155,6 +157,8 @@ def _document(tmpl: Table, skeleton: Skeleton, joints: list[dict[str, Any]], tri
     if skipped:
         prov["skipped_channels"] = [{"channel": s["channel"], "reason": s["reason"]} for s in skipped]
     prov.update(given)
+    if acceptance is not None:
+        prov["acceptance"] = dict(acceptance)
     return {
         "format": TABLE_FORMAT,
         "format_version": FORMAT_VERSION,
@@ -164,7 +168,7 @@ def _document(tmpl: Table, skeleton: Skeleton, joints: list[dict[str, Any]], tri
         "body_model": skeleton.body_model,
         "estimator": estimator or (tmpl.estimator if tmpl.body_model == skeleton.body_model
                                    else "unspecified"),
-        "status": "validated" if validated else "uncalibrated",
+        "status": status,
         "provenance": prov,
         "joints": joints,
     }
