@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import calibrations
+from core.calibration.thresholds import DEFAULT_THRESHOLDS, ValidationThresholds
 from core.schema import Field, SchemaError
 
 __all__ = [
@@ -301,18 +302,62 @@ def parse_table(
         raise top.fail(f"at most one root joint (parent null) is allowed, got {roots}", "joints")
     provenance = top.child("provenance").obj()
     top.child("provenance").text("source")
+    status = top.enum("status", STATUSES)
+    if status == "validated":
+        _check_validated(top, joints)
     return Table(
         id=top.text("id"),
         version=top.text("version"),
         title=top.text("title"),
         body_model=body_model,
         estimator=top.text("estimator"),
-        status=top.enum("status", STATUSES),
+        status=status,
         skeleton=skeleton,
         joints=joints,
         provenance=dict(provenance),
         source_path=source_path,
     )
+
+
+def _recorded_thresholds(prov: Field) -> ValidationThresholds:
+    """``provenance.acceptance.thresholds`` where a fit recorded them, else the defaults."""
+    if not prov.has("acceptance"):
+        return DEFAULT_THRESHOLDS
+    acceptance = prov.child("acceptance")
+    acceptance.obj()
+    if not acceptance.has("thresholds"):
+        return DEFAULT_THRESHOLDS
+    f = acceptance.child("thresholds")
+    try:
+        return ValidationThresholds.from_mapping(f.obj())
+    except ValueError as exc:
+        raise f.fail(str(exc)) from None
+
+
+def _check_validated(top: Field, joints: tuple[JointSpec, ...]) -> None:
+    """A ``validated`` table must have earned it (``core.calibration.thresholds``): every clinical
+    channel's stored held-out result passes the recorded (else default) thresholds, and the
+    evaluation's subject count, where ``provenance.metrics`` states it, is enough."""
+    prov = top.child("provenance")
+    thresholds = _recorded_thresholds(prov)
+    advice = "give the failing channel role 'informational' or the table a non-clinical status"
+    metrics = prov.obj().get("metrics")
+    if isinstance(metrics, Mapping) and "subjects" in metrics:
+        failed = thresholds.evaluation_failures(metrics["subjects"])
+        if failed:
+            raise prov.fail(f"status 'validated' needs {thresholds.describe()}; {failed[0]}",
+                            "metrics.subjects")
+    for jf, joint in zip(top.items("joints"), joints, strict=True):
+        for cf, ch in zip(jf.labelled(joint.name).items("channels"), joint.channels, strict=True):
+            if ch.role != "clinical":
+                continue
+            for side, entry in ch.heldout.items():
+                reasons = thresholds.channel_failures(entry)
+                if reasons:
+                    raise cf.labelled(ch.name).fail(
+                        f"status 'validated' but this clinical channel's held-out result fails "
+                        f"{thresholds.describe()}: {'; '.join(reasons)}; {advice}",
+                        "heldout" if side is None else f"heldout.{side}")
 
 
 def _parse_joint(f: Field, skeleton: Skeleton) -> JointSpec:

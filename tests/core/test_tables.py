@@ -98,10 +98,19 @@ def test_the_shipped_table_parses() -> None:
     assert table.id == "soma_gemx" and table.skeleton.body_model == "SOMA"
 
 
+def without_heldout(doc: dict[str, Any]) -> None:
+    for j in doc["joints"]:
+        for ch in j["channels"]:
+            ch.pop("heldout", None)
+
+
 def test_status_decides_what_may_be_called_clinical() -> None:
+    # 'validated' without the paper's held-out numbers: most of them fail the validation
+    # thresholds, which a validated table must pass (tests/core/test_validation_thresholds.py)
     for status, clinical in (("published", True), ("validated", True), ("geometric", False),
                              ("uncalibrated", False)):
-        table = parse_table(table_with(lambda d, s=status: set_(d, "status", s)), doc="t")
+        table = parse_table(table_with(lambda d, s=status: (set_(d, "status", s), without_heldout(d))),
+                            doc="t")
         assert table.is_clinical is clinical
         assert any(c.clinical for c in table.channels) is clinical
 
