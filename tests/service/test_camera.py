@@ -213,7 +213,7 @@ def test_camera_frames_are_estimated_in_a_worker_process_that_leaves_nothing_beh
     with open_camera(server, "cam") as (ws, ready):
         webcam = Webcam(ws, demo_jpegs(90))
         try:
-            assert ready["type"] == "ready" and ready["estimator"] == "mediapipe-pose-full"
+            assert ready["type"] == "ready" and ready["estimator"] == "mediapipe-fit-full"
             assert next_text(ws, "hello", timeout=30)["stream"] == "cam"
             frames = [next_frame(ws) for _ in range(45)]
             camera_workers = server.workers() - before

@@ -335,7 +335,7 @@ def _camera(addr: str, ws: ClientConnection, ready: dict[str, Any], jpegs: list[
     sender.start()
     try:
         hello = next_text(ws, "hello", timeout=30)
-        assert hello["stream"] == "cam" and hello["estimator"] == "mediapipe-pose-full"
+        assert hello["stream"] == "cam" and hello["estimator"] == "mediapipe-fit-full"
         frames = [next_frame(ws) for _ in range(30)]
         with connect(f"ws://{addr}/ws/camera") as second:
             error = json.loads(second.recv(timeout=10))

@@ -268,7 +268,7 @@ def test_without_the_preview_there_is_no_image_and_no_kp(store: SqliteStore) -> 
         for fmt in ("msgpack", "json"):
             with connect(f"ws://{addr}/ws/live?format={fmt}") as ws:
                 hello, got = frames(ws, 20)
-            assert "keypoints" not in hello and hello["estimator"] == "mediapipe-pose-full"
+            assert "keypoints" not in hello and hello["estimator"] == "mediapipe-fit-full"
             assert all(set(f) == FRAME_KEYS for f in got)
             assert any(f["valid"] for f in got)
         assert not in_shm(preview_name(s.instance)), "the setting wins over the WorkerConfig: no slot"

@@ -172,7 +172,7 @@ def test_mediapipe_worker_on_the_bundled_clip(supervisor_factory: Factory) -> No
         reader.close()
     valid = [f for f in frames if f.valid]
     assert len(valid) >= 40
-    assert valid[0].info.estimator == "mediapipe-pose-full" and valid[0].info.table == "mediapipe_landmarks"
+    assert valid[0].info.estimator == "mediapipe-fit-full" and valid[0].info.table == "mediapipe_fit"
     assert valid[0].keypoints is not None and valid[0].keypoints.shape == (33, 3)
     ts = np.array([f.t for f in frames])
     # the first interval spans the model's warm-up, during which a paced source drops frames (more
@@ -253,7 +253,7 @@ def test_a_push_worker_answers_each_frame_refuses_garbage_and_survives_a_kill() 
     worker = PushWorker(name)
     try:
         info = worker.start(60)
-        assert info.estimator == "mediapipe-pose-full"
+        assert info.estimator == "mediapipe-fit-full"
         pid = worker.health().pid
         assert pid is not None and pid != os.getpid()
         worker.submit(jpegs[0], 10.0)
