@@ -58,6 +58,9 @@ COPY examples/squat_soma.npz examples/walk_soma.npz examples/
 # The same install as README and CI: scripts/setup makes /app/.venv with the pinned versions
 # (MediaPipe with --no-deps). Owned by root, so the service cannot change its own code. The wheels
 # bundle their native libraries; the slim base's libc, libstdc++ and zlib are all they need.
+# It also copies MediaPipe's lite and heavy pose models from the web stage's @mediapipe/pose into
+# the installed mediapipe package (the wheel bundles only the full model), so that
+# JOINTANGLES_ESTIMATOR=mediapipe:lite or mediapipe:heavy run offline too.
 COPY --from=web /web/node_modules service/server/ui/node_modules
 RUN PIP_NO_CACHE_DIR=1 scripts/setup \
     && mkdir /data && chown jointangles:jointangles /data
