@@ -24,7 +24,14 @@ from core.calibration.cli import main
 from core.calibration.fitting.acceptance import accept
 from core.calibration.synthetic_dataset import make_synthetic_dataset
 from core.calibration.thresholds import DEFAULT_THRESHOLDS, ValidationThresholds
-from core.tables import CALIBRATIONS_DIR, SchemaError, load_skeleton, load_table, parse_table
+from core.tables import (
+    CALIBRATIONS_DIR,
+    SchemaError,
+    load_skeleton,
+    load_table,
+    parse_table,
+    shipped_tables,
+)
 
 CLINICAL = ("hip_flexion", "hip_adduction", "hip_rotation")
 
@@ -220,8 +227,10 @@ def test_the_recorded_thresholds_are_the_ones_a_validated_table_is_held_to(fits:
 
 
 def test_the_published_table_relabelled_validated_is_rejected_and_shipped_tables_load() -> None:
-    for name in ("soma_gemx", "mediapipe_landmarks", "mhr_sam3d"):
-        load_table(name)
+    tables = {name: load_table(name) for name in shipped_tables()}
+    assert {"soma_gemx", "mediapipe_landmarks", "mhr_sam3d"} <= set(tables)
+    # MediaPipe's tables (the rig's, the body fit's) rest on no multi-subject held-out evaluation
+    assert not any(t.is_clinical for name, t in tables.items() if name.startswith("mediapipe"))
     soma = json.loads((CALIBRATIONS_DIR / "soma_gemx.json").read_text(encoding="utf-8"))
     soma["status"] = "validated"  # the paper's Table B1 numbers: pelvis_tilt r 0.491
     with pytest.raises(SchemaError, match=r"joints\[0\] \(pelvis\)\.channels\[0\] \(pelvis_tilt\)\.heldout: "
