@@ -15,10 +15,11 @@ import cv2
 import numpy as np
 import pytest
 
-from service.capture.estimators import Estimator, EstimatorError, create_estimator, parse_mediapipe
+from service.capture.estimators import Estimator, EstimatorError, create_estimator
 from service.capture.estimators import mediapipe as mediapipe_module
 from service.capture.estimators.mediapipe import model_path
 from service.capture.worker import DEMO_CLIP
+from service.estimator_spec import EstimatorSpecError, parse_mediapipe
 from service.frames import ImageFrame, RotationFrame
 from service.server.sessions.recording import _model_version
 
@@ -87,7 +88,7 @@ def test_parse_mediapipe_accepts_model_and_rig(arg: str, expected: tuple[str, bo
 
 @pytest.mark.parametrize("arg", ["huge", "rig:rig", "full:heavy", "heavy:rig:fit", "heavy:rig:x", "Heavy"])
 def test_parse_mediapipe_rejects_other_specs_naming_what_is_expected(arg: str) -> None:
-    with pytest.raises(EstimatorError, match=r"mediapipe:lite\|full\|heavy") as info:
+    with pytest.raises(EstimatorSpecError, match=r"mediapipe:lite\|full\|heavy") as info:
         parse_mediapipe(arg)
     assert f"mediapipe:{arg}" in str(info.value), "the message quotes the spec it refused"
 

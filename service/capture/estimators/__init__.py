@@ -12,6 +12,7 @@ the command line pass around:
 from __future__ import annotations
 
 from service.capture.estimators.base import Estimator, EstimatorError
+from service.estimator_spec import EstimatorSpecError, parse_mediapipe
 
 __all__ = ["DEFAULT_ESTIMATOR", "Estimator", "EstimatorError", "create_estimator", "parse_mediapipe"]
 
@@ -22,7 +23,10 @@ def create_estimator(spec: str = DEFAULT_ESTIMATOR) -> Estimator:
     """Build the estimator ``spec`` names; raises ``EstimatorError`` with the reason."""
     kind, _, arg = spec.partition(":")
     if kind == "mediapipe":
-        model, rig = parse_mediapipe(arg)
+        try:
+            model, rig = parse_mediapipe(arg)
+        except EstimatorSpecError as e:
+            raise EstimatorError(str(e)) from None
         if rig:
             from service.capture.estimators.mediapipe import MediaPipePoseEstimator
             return MediaPipePoseEstimator(model=model)
@@ -33,14 +37,3 @@ def create_estimator(spec: str = DEFAULT_ESTIMATOR) -> Estimator:
         return OnnxEstimator(arg)
     raise EstimatorError(f"unknown estimator {spec!r}: expected 'mediapipe[:lite|full|heavy][:rig]' "
                          f"or 'onnx:MANIFEST.json'")
-
-
-def parse_mediapipe(arg: str) -> tuple[str, bool]:
-    """The part of a ``mediapipe:...`` spec after the colon -> (model, use the rig)."""
-    parts = [p for p in arg.split(":") if p] if arg else []
-    models = [p for p in parts if p in ("lite", "full", "heavy")]
-    rigs = [p for p in parts if p in ("rig", "fit")]
-    if len(parts) != len(models) + len(rigs) or len(models) > 1 or len(rigs) > 1:
-        raise EstimatorError(f"unknown estimator 'mediapipe:{arg}': expected 'mediapipe', "
-                             f"'mediapipe:lite|full|heavy', optionally followed by ':rig' or ':fit'")
-    return (models[0] if models else "full"), rigs == ["rig"]

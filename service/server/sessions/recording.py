@@ -30,7 +30,7 @@ from fastapi import HTTPException
 
 from core.analysis.summary import summarise
 from core.tables import Table, load_table
-from service.capture.estimators import EstimatorError, parse_mediapipe
+from service.estimator_spec import EstimatorSpecError, parse_mediapipe
 from service.server.live import LiveFrame, LiveStream
 from service.store import (
     RecorderError,
@@ -385,6 +385,6 @@ def _mediapipe_model(estimator: str) -> tuple[str, bool] | None:
         return None
     try:
         model, rig = parse_mediapipe(arg)
-    except EstimatorError:
+    except EstimatorSpecError:
         return None
     return model, not rig
