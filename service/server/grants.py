@@ -13,6 +13,10 @@ an invite's expiry. The grant is ended, and the socket closed with an ``end`` me
   not retry with the same credential). A revoked key found by the re-check is also forgotten by
   the verified-key cache (``Runtime.key_gate.invalidate``), so REST refuses it at once too.
 
+A socket registers its grant before it is accepted and is checked once right after
+(``Grants.recheck``): a revocation that landed between the handshake's check and the registration
+found no grant to end, and must not wait for the next re-check.
+
 The re-check never runs scrypt: keys are looked up by id in the store's key list, an invite's
 expiry is the one read at the handshake. A key id the store does not know (keys verified
 elsewhere, e.g. a fixed test verifier) is left alone. Ending a grant is thread-safe (routes run
@@ -142,7 +146,19 @@ class Grants:
     def check(self, store: Store, recordings: Mapping[str, object]) -> list[tuple[Grant, int, str]]:
         """Which open grants have ended, with their close code and reason (blocking: the store);
         the caller ends them (``Grant.end``)."""
-        grants = self.snapshot()
+        return self._ended(self.snapshot(), store, recordings)
+
+    def recheck(self, grant: Grant, store: Store,
+                recordings: Mapping[str, object]) -> tuple[int, str] | None:
+        """``grant``'s close code and reason if it has ended, else None (blocking: the store). Run
+        once right after ``open``: a revocation that landed between the handshake's check and the
+        registration found no grant to end (``revoke_key``/``revoke_invite``), so without this
+        only the next re-check would end it."""
+        found = self._ended([grant], store, recordings)
+        return (found[0][1], found[0][2]) if found else None
+
+    def _ended(self, grants: list[Grant], store: Store,
+               recordings: Mapping[str, object]) -> list[tuple[Grant, int, str]]:
         out: list[tuple[Grant, int, str]] = []
         now = self._clock()
         revoked: set[str] = set()
@@ -169,14 +185,13 @@ class Grants:
                 continue
             try:
                 ended = await asyncio.to_thread(self.check, rt.store, rt.recordings)
+                for grant, code, reason in ended:
+                    if grant.key_id is not None and code == CLOSE_REVOKED:
+                        rt.key_gate.invalidate(grant.key_id)  # the verified-key cache forgets it now
+                    grant.end(code, reason)
             except Exception as exc:  # the store is down for a moment: check again next time
+                # (whatever failed, the re-check must go on: a dead watch task fails silently)
                 log.warning("grants: re-check failed: %s", exc)
-                continue
-            invalidate = rt.key_gate.invalidate
-            for grant, code, reason in ended:
-                if grant.key_id is not None and code == CLOSE_REVOKED:
-                    invalidate(grant.key_id)  # the verified-key cache forgets the key now
-                grant.end(code, reason)
 
 
 def _revoked_invites(store: Store, session_ids: set[str | None]) -> set[str]:

@@ -19,7 +19,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from service.server.access import Access, requires, websocket_access
-from service.server.broadcast import CLOSE_TRY_AGAIN, Broadcaster, websocket_send
+from service.server.broadcast import CLOSE_TRY_AGAIN, websocket_send
 from service.server.ingest.link import HubDep, IngestHub, get_hub
 from service.server.live import LiveStream
 from service.server.protocol import Format
@@ -29,6 +29,7 @@ from service.server.sessions.rules import is_preview, may_watch_session, may_wat
 __all__ = ["router"]
 
 router = APIRouter(tags=["streams"])
+_RECANCEL_S = 0.05  # a task that ran on after cancel() is cancelled again after this (``_stop``)
 
 
 def _ingester(hub: IngestHub, stream_id: str) -> Access | None:
@@ -100,16 +101,24 @@ async def _serve_stream(rt: Runtime, websocket: WebSocket, stream_id: str | None
     if stream is None:
         await websocket.close(code=1008, reason=missing)
         return
-    expires_at = await _invite_expiry(rt, websocket, access)
     ended: asyncio.Future[tuple[int, str]] = asyncio.get_running_loop().create_future()
 
     def end(code: int, reason: str) -> None:
         if not ended.done():
             ended.set_result((code, reason))
 
-    grant = rt.grants.open(access.actor, end, session_id=session_id, recording=active, expires_at=expires_at)
+    grant = rt.grants.open(access.actor, end, session_id=session_id, recording=active)
     try:
+        # Registered first, checked after: a revocation from now on finds the grant
+        # (Grants.revoke_key/revoke_invite end it), one that landed since the handshake's check
+        # is seen here; either way the socket ends at once, not at the next re-check.
+        grant.expires_at = await _invite_expiry(rt, websocket, access)
+        verdict = await asyncio.to_thread(rt.grants.recheck, grant, rt.store, rt.recordings)
         await websocket.accept()
+        if verdict is not None:
+            grant.end(*verdict)
+            await _send_end(websocket, stream, session_id, *verdict)  # not a frame, not the hello
+            return
         await _run_viewer(websocket, stream, fmt, ended, session_id)
     finally:
         rt.grants.close(grant)
@@ -126,28 +135,53 @@ async def _run_viewer(websocket: WebSocket, stream: LiveStream, fmt: Format,
     try:
         waiting: set[asyncio.Future[Any]] = {sender, receiver, ended}
         done, _ = await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
-        close: tuple[int, str] | None = None
         if ended in done:
             stream.broadcaster.unsubscribe(sub)
-            await Broadcaster.cancel(sender)
-            code, why = ended.result()
-            doc = {"type": "end", "stream": stream.id, "reason": why}
-            if session_id is not None:
-                doc["session"] = session_id
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(websocket.send_text(json.dumps(doc)), timeout=1.0)
-            close = (code, why)
+            sub.queue.clear()  # what was queued is not sent after the grant ended
+            await _stop(sender)
+            await _send_end(websocket, stream, session_id, *ended.result())
         elif sender in done and (sub.closed_reason or sub.ended):
-            close = (CLOSE_TRY_AGAIN, sub.closed_reason) if sub.closed_reason else (1001, sub.ended)
-        if close is not None:
             stream.broadcaster.unsubscribe(sub)
-            # a client that stopped reading cannot take the close frame either: do not wait on it
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(websocket.close(code=close[0], reason=close[1][:120]), timeout=1.0)
+            await _close(websocket, *((CLOSE_TRY_AGAIN, sub.closed_reason) if sub.closed_reason
+                                      else (1001, sub.ended)))
     finally:
         stream.broadcaster.unsubscribe(sub)
-        await Broadcaster.cancel(sender)
-        await Broadcaster.cancel(receiver)
+        await _stop(sender)
+        await _stop(receiver)
+
+
+async def _send_end(websocket: WebSocket, stream: LiveStream, session_id: str | None,
+                    code: int, why: str) -> None:
+    """The grant ended: an ``end`` message with the reason, then the close with ``code``."""
+    doc = {"type": "end", "stream": stream.id, "reason": why}
+    if session_id is not None:
+        doc["session"] = session_id
+    with contextlib.suppress(Exception):
+        await asyncio.wait_for(websocket.send_text(json.dumps(doc)), timeout=1.0)
+    await _close(websocket, code, why)
+
+
+async def _close(websocket: WebSocket, code: int, reason: str) -> None:
+    # a client that stopped reading cannot take the close frame either: do not wait on it
+    with contextlib.suppress(Exception):
+        await asyncio.wait_for(websocket.close(code=code, reason=reason[:120]), timeout=1.0)
+
+
+async def _stop(task: asyncio.Task[Any]) -> None:
+    """Cancel ``task`` and wait until it has ended, cancelling again while it runs on.
+
+    One ``cancel()`` is not enough on Python 3.11: ``asyncio.wait_for`` returns the result of an
+    awaitable that completed just as the cancellation landed and drops the cancellation
+    (CPython gh-86296, fixed in 3.12). The sender (``Broadcaster.send_loop``) sends every frame
+    through ``wait_for``: a grant ending as a frame's send completed left it waiting for frames
+    that never come (it was unsubscribed), ``Broadcaster.cancel`` waiting on it for ever, and a
+    revoked invite's socket open with no ``end`` and no close. A cancellation of the caller is
+    not swallowed here (``Broadcaster.cancel`` suppresses it)."""
+    while not task.done():
+        task.cancel()
+        await asyncio.wait({task}, timeout=_RECANCEL_S)  # returns as soon as the task is done
+    if not task.cancelled():
+        task.exception()  # retrieved: a sender's error is not logged as never retrieved
 
 
 async def _invite_expiry(rt: Runtime, websocket: WebSocket, access: Access) -> float | None:
@@ -157,7 +191,7 @@ async def _invite_expiry(rt: Runtime, websocket: WebSocket, access: Access) -> f
     if not token or not access.actor.startswith("invite:"):
         return None
     found = await asyncio.to_thread(rt.store.verify_invite, token)
-    return 0.0 if found is None else found.expires_at  # gone meanwhile: ends at the next re-check
+    return 0.0 if found is None else found.expires_at  # gone meanwhile: the grant's recheck ends it
 
 
 async def _drain_client(websocket: WebSocket) -> None:
