@@ -55,52 +55,82 @@ class Posed:
 
 
 class Kinematics:
-    """Forward kinematics for one ``BodyShape`` (rebuild it when the shape changes)."""
+    """Forward kinematics for one ``BodyShape`` (rebuild it when the shape changes).
+
+    Vectorised by tree depth: the segments of one depth are posed in one batched product, so a
+    pose costs a handful of numpy calls whatever the number of segments.
+    """
 
     def __init__(self, shape: BodyShape) -> None:
         self.shape = shape
+        n = len(SEGMENTS)
         self._offsets = shape.joint_offsets()
         self._marker_offsets = shape.marker_offsets()
         self._marker_segment = np.array([seg for _, seg, _ in MARKERS])
-        self._dofs_of = [[k for k, d in enumerate(DOFS) if d.segment == s] for s in range(len(SEGMENTS))]
-        # moves[m, k]: DOF k (pose-vector index) moves marker m
-        desc = np.zeros((len(SEGMENTS), len(SEGMENTS)), dtype=bool)  # desc[a, b]: b is a or below a
-        for b in range(len(SEGMENTS)):
+        depth = [0] * n
+        for s in range(1, n):
+            depth[s] = depth[PARENT[s]] + 1
+        self._levels = [np.array([s for s in range(n) if depth[s] == d]) for d in range(1, max(depth) + 1)]
+        self._parents = [np.array([PARENT[s] for s in level]) for level in self._levels]
+        # for every segment, the DOF (index into q) of its Z, X and Y rotation, or -1
+        self._zxy = np.full((n, 3), -1)
+        for k, d in enumerate(DOFS):
+            self._zxy[d.segment, {2: 0, 0: 1, 1: 2}[d.axis]] = k
+        # where each DOF's axis sits in the per-segment axis arrays
+        self._dof_segment = np.array([d.segment for d in DOFS])
+        self._dof_slot = np.array([{2: 0, 0: 1, 1: 2}[d.axis] for d in DOFS])
+        desc = np.zeros((n, n), dtype=bool)  # desc[a, b]: b is a or below a
+        for b in range(n):
             a = b
             while a >= 0:
                 desc[a, b] = True
                 a = PARENT[a]
-        moves = np.ones((len(MARKERS), N_DOF), dtype=bool)
+        moves = np.ones((len(MARKERS), N_DOF), dtype=bool)  # moves[m, k]: entry k moves marker m
         for k, d in enumerate(DOFS):
             moves[:, 6 + k] = desc[d.segment, self._marker_segment]
-        self._moves = moves
+        self._moves = moves.astype(np.float64)
+
+    def _local(self, q: Float) -> tuple[Float, Float, Float]:
+        """``Rz, Rx, Ry [12, 3, 3]`` of every segment's Z, X, Y angles (0 where it has none)."""
+        ang = np.where(self._zxy >= 0, np.concatenate([q, [0.0]])[self._zxy], 0.0)
+        c, s = np.cos(ang), np.sin(ang)
+        n = len(SEGMENTS)
+        Rz, Rx, Ry = np.zeros((n, 3, 3)), np.zeros((n, 3, 3)), np.zeros((n, 3, 3))
+        cz, sz, cx, sx, cy, sy = c[:, 0], s[:, 0], c[:, 1], s[:, 1], c[:, 2], s[:, 2]
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = cz, -sz, sz, cz, 1.0
+        Rx[:, 0, 0], Rx[:, 1, 1], Rx[:, 1, 2], Rx[:, 2, 1], Rx[:, 2, 2] = 1.0, cx, -sx, sx, cx
+        Ry[:, 0, 0], Ry[:, 0, 2], Ry[:, 1, 1], Ry[:, 2, 0], Ry[:, 2, 2] = cy, sy, 1.0, -sy, cy
+        return Rz, Rx, Ry
 
     def pose(self, R_root: Float, t_root: Float, q: Float) -> Posed:
         """Evaluate the skeleton at root rotation ``R_root`` (seg2cam), translation ``t_root``
         (m) and joint angles ``q [len(DOFS)]`` (rad); the root increment is taken as zero."""
         n = len(SEGMENTS)
+        Rz, Rx, Ry = self._local(q)
         R = np.empty((n, 3, 3))
         origin = np.empty((n, 3))
+        seg_axes = np.empty((n, 3, 3))  # [segment, slot (Z, X, Y), xyz]
+        R[0], origin[0] = R_root, t_root
+        for level, parents in zip(self._levels, self._parents, strict=True):
+            RP = R[parents]
+            A = RP @ Rz[level]
+            B = A @ Rx[level]
+            R[level] = B @ Ry[level]
+            origin[level] = origin[parents] + np.einsum("nij,nj->ni", RP, self._offsets[level])
+            seg_axes[level, 0], seg_axes[level, 1], seg_axes[level, 2] = RP[:, :, 2], A[:, :, 0], B[:, :, 1]
         axes = np.empty((N_DOF, 3))
         centres = np.empty((N_DOF, 3))
         axes[:3] = _EYE
         centres[:3] = t_root
-        for s in range(n):
-            p = PARENT[s]
-            if p < 0:
-                Rs, o = R_root, t_root
-            else:
-                Rs, o = R[p], origin[p] + R[p] @ self._offsets[s]
-            for k in self._dofs_of[s]:
-                a = DOFS[k].axis
-                axes[6 + k] = Rs[:, a]
-                centres[6 + k] = o
-                Rs = Rs @ elementary(a, q[k])
-            R[s], origin[s] = Rs, o
-        markers = origin[self._marker_segment] + np.einsum(
-            "mij,mj->mi", R[self._marker_segment], self._marker_offsets)
+        axes[6:] = seg_axes[self._dof_segment, self._dof_slot]
+        centres[6:] = origin[self._dof_segment]
+        ms = self._marker_segment
+        markers = origin[ms] + np.einsum("mij,mj->mi", R[ms], self._marker_offsets)
         lever = markers[:, None, :] - centres[None, :, :]  # [M, N, 3]
-        J = np.cross(np.broadcast_to(axes, lever.shape), lever)
-        J[:, 3:6, :] = _EYE
-        J *= self._moves[:, :, None]
-        return Posed(R=R, origin=origin, markers=markers, J=np.ascontiguousarray(J.transpose(0, 2, 1)))
+        a0, a1, a2 = axes[None, :, 0], axes[None, :, 1], axes[None, :, 2]
+        l0, l1, l2 = lever[..., 0], lever[..., 1], lever[..., 2]
+        J = np.empty((len(ms), 3, N_DOF))
+        J[:, 0], J[:, 1], J[:, 2] = a1 * l2 - a2 * l1, a2 * l0 - a0 * l2, a0 * l1 - a1 * l0
+        J[:, :, 3:6] = _EYE
+        J *= self._moves[:, None, :]
+        return Posed(R=R, origin=origin, markers=markers, J=J)

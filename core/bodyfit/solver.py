@@ -29,6 +29,9 @@ __all__ = ["Camera", "FitSettings", "Observation", "Pose", "Prior", "solve"]
 Float = NDArray[np.float64]
 _HIPS = [i for i, (lm, _, _) in enumerate(MARKERS) if lm in (23, 24)]
 _LUMBAR = [k for k, d in enumerate(DOFS) if d.channel in ("lumbar_extension", "lumbar_bending")]
+_LUMBAR_X = [6 + k for k in _LUMBAR]
+_DIAG = (np.arange(N_DOF), np.arange(N_DOF))
+_EMPTY = np.zeros(0)
 _M = {lm: i for i, (lm, _, _) in enumerate(MARKERS)}
 #: Marker pairs whose direction the depth prior compares (MediaPipe landmark indices).
 _BONES = [(24, 23), (12, 11), (24, 12), (23, 11),
@@ -68,7 +71,7 @@ class FitSettings:
     sigma_step_m: float = 0.05  # root translation change per 1/30 s
     sigma_lumbar_deg: float = 3.0
     min_visibility: float = 0.1
-    iterations: int = 4
+    iterations: int = 1
     first_iterations: int = 40
     damping: float = 1e-3
 
@@ -131,23 +134,39 @@ class _Terms:
         self.bone_w = np.where(n[:, 0] > 1e-6, np.minimum(self.w[_BA], self.w[_BB]), 0.0)
         self.sig_px = settings.sigma_image * obs.image_side
         self.sig_w = np.array([settings.sigma_world_xy, settings.sigma_world_xy, settings.sigma_world_z])
+        self.sig_limit = math.radians(settings.sigma_limit_deg)
+        self.sig_lumbar = math.radians(settings.sigma_lumbar_deg)
+        self.inv_step = np.zeros(N_DOF)
+        if prior is not None:
+            scale = max(prior.dt * 30.0, 1e-3) ** 0.5  # a random walk: sigma grows with sqrt(dt)
+            self.inv_step[:] = 1.0 / (math.radians(settings.sigma_step_deg) * scale)
+            self.inv_step[3:6] = 1.0 / (settings.sigma_step_m * scale)
 
-    def evaluate(self, posed: Posed, pose: Pose) -> tuple[Float, Float]:
-        """Residuals ``r`` and Jacobian ``J [len(r), N_DOF]`` at ``posed``."""
-        rs = [self._image(posed), self._world(posed), self._limit(pose), self._lumbar(pose)]
-        if self.prior is not None:
-            rs.append(self._continuity(pose, self.prior))
-        r = np.concatenate([a for a, _ in rs])
-        J = np.concatenate([b for _, b in rs])
-        return r, J
+    def evaluate(self, posed: Posed, pose: Pose, *, jacobian: bool = True
+                 ) -> tuple[float, Float, Float]:
+        """Cost, gradient ``J^T r [N_DOF]`` and Gauss-Newton matrix ``J^T J`` at ``posed``
+        (the last two empty when not ``jacobian``). The priors' Jacobians are diagonal, so they
+        are added to the diagonal directly instead of as rows."""
+        r_img, J_img = self._image(posed, jacobian)
+        r_wld, J_wld = self._world(posed, jacobian)
+        r_pri, d_pri = self._diagonal(pose)
+        cost = float(r_img @ r_img + r_wld @ r_wld + np.sum(r_pri * r_pri))
+        if not jacobian:
+            return cost, _EMPTY, _EMPTY
+        H = J_img.T @ J_img + J_wld.T @ J_wld
+        H[_DIAG] += np.sum(d_pri * d_pri, axis=0)
+        g = J_img.T @ r_img + J_wld.T @ r_wld + np.sum(d_pri * r_pri, axis=0)
+        return cost, g, H
 
-    def _image(self, posed: Posed) -> tuple[Float, Float]:
+    def _image(self, posed: Posed, jacobian: bool) -> tuple[Float, Float]:
         X = posed.markers
         z = np.maximum(X[:, 2], 1e-3)
         f = self.obs.camera.f
         u = f * X[:, 0] / z + self.obs.camera.cx
         v = f * X[:, 1] / z + self.obs.camera.cy
         r = np.stack([u - self.uv[:, 0], v - self.uv[:, 1]], axis=1) / self.sig_px  # [M, 2]
+        if not jacobian:
+            return self._robust(r, None)
         d = np.zeros((len(z), 2, 3))
         d[:, 0, 0] = d[:, 1, 1] = f / z
         d[:, 0, 2] = -f * X[:, 0] / z**2
@@ -155,49 +174,46 @@ class _Terms:
         J = np.einsum("mab,mbn->man", d, posed.J) / self.sig_px
         return self._robust(r, J)
 
-    def _world(self, posed: Posed) -> tuple[Float, Float]:
+    def _world(self, posed: Posed, jacobian: bool) -> tuple[Float, Float]:
         """Each bone's direction against the world landmarks' (unit vectors, per camera axis)."""
         X = posed.markers
         v = X[_BB] - X[_BA]
         length = np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-6)
         r = (v / length - self.bone_dir) / self.sig_w
+        if not jacobian:
+            return self._robust(r, None, self.bone_w)
         J = (posed.J[_BB] - posed.J[_BA]) / length[:, :, None] / self.sig_w[None, :, None]
         return self._robust(r, J, self.bone_w)
 
-    def _robust(self, r: Float, J: Float, weights: Float | None = None) -> tuple[Float, Float]:
+    def _robust(self, r: Float, J: Float | None, weights: Float | None = None) -> tuple[Float, Float]:
         """Visibility weights and a Huber loss as IRLS weights, flattened to rows."""
         k = self.s.huber
         norm = np.sqrt(np.sum(r * r, axis=1))
         huber = np.where(norm > k, np.sqrt(k / np.maximum(norm, 1e-12)), 1.0)
         w = ((self.w if weights is None else weights) * huber)[:, None]
-        return (r * w).reshape(-1), (J * w[:, :, None]).reshape(-1, N_DOF)
+        rows = (r * w).reshape(-1)
+        if J is None:
+            return rows, _EMPTY
+        return rows, (J * w[:, :, None]).reshape(-1, N_DOF)
 
-    def _limit(self, pose: Pose) -> tuple[Float, Float]:
-        q, sig = pose.q, math.radians(self.s.sigma_limit_deg)
+    def _diagonal(self, pose: Pose) -> tuple[Float, Float]:
+        """The priors as ``r [3, N_DOF]`` with diagonal Jacobians ``d [3, N_DOF]``: joint
+        limits, the lumbar prior and continuity (zero rows where a term does not apply)."""
+        r, d = np.zeros((3, N_DOF)), np.zeros((3, N_DOF))
+        q = pose.q
         over, under = q > self.hi, q < self.lo
-        r = (np.where(over, q - self.hi, 0.0) + np.where(under, q - self.lo, 0.0)) / sig
-        J = np.zeros((len(DOFS), N_DOF))
-        J[np.arange(len(DOFS)), 6 + np.arange(len(DOFS))] = (over | under) / sig
-        return r, J
-
-    def _lumbar(self, pose: Pose) -> tuple[Float, Float]:
-        sig = math.radians(self.s.sigma_lumbar_deg)
-        J = np.zeros((len(_LUMBAR), N_DOF))
-        J[np.arange(len(_LUMBAR)), [6 + k for k in _LUMBAR]] = 1.0 / sig
-        return pose.q[_LUMBAR] / sig, J
-
-    def _continuity(self, pose: Pose, prior: Prior) -> tuple[Float, Float]:
-        scale = max(prior.dt * 30.0, 1e-3) ** 0.5  # a random walk: sigma grows with sqrt(dt)
-        sq = math.radians(self.s.sigma_step_deg) * scale
-        st = self.s.sigma_step_m * scale
-        rot = _rotvec(pose.R_root @ prior.pose.R_root.T)
-        r = np.concatenate([rot / sq, (pose.t_root - prior.pose.t_root) / st,
-                            (pose.q - prior.pose.q) / sq])
-        J = np.zeros((N_DOF, N_DOF))
-        J[:3, :3] = np.eye(3) / sq
-        J[3:6, 3:6] = np.eye(3) / st
-        J[6:, 6:] = np.eye(len(DOFS)) / sq
-        return r, J
+        r[0, 6:] = (np.where(over, q - self.hi, 0.0) + np.where(under, q - self.lo, 0.0)) / self.sig_limit
+        d[0, 6:] = (over | under) / self.sig_limit
+        r[1, _LUMBAR_X] = q[_LUMBAR] / self.sig_lumbar
+        d[1, _LUMBAR_X] = 1.0 / self.sig_lumbar
+        if self.prior is not None:
+            prior = self.prior.pose
+            r[2, :3] = _rotvec(pose.R_root @ prior.R_root.T)
+            r[2, 3:6] = pose.t_root - prior.t_root
+            r[2, 6:] = q - prior.q
+            r[2] *= self.inv_step
+            d[2] = self.inv_step
+        return r, d
 
 
 def _rotvec(R: Float) -> Float:
@@ -229,24 +245,21 @@ def solve(kin: Kinematics, obs: Observation, start: Pose, *, settings: FitSettin
     terms = _Terms(obs, settings, bounds, prior)
     pose = start
     posed = kin.pose(pose.R_root, pose.t_root, pose.q)
-    r, J = terms.evaluate(posed, pose)
-    cost = float(r @ r)
+    cost, g, H = terms.evaluate(posed, pose)
     lam = settings.damping
-    for _ in range(iterations):
-        H = J.T @ J
-        g = J.T @ r
+    for i in range(iterations):
         damped = H + lam * (np.diag(np.diag(H)) + np.eye(N_DOF))
         step = np.asarray(np.linalg.solve(damped, -g), dtype=np.float64)
-        trial = Pose(R_root=rotvec_to_matrix(step[:3]) @ pose.R_root, t_root=pose.t_root + step[3:6],
-                     q=pose.q + step[6:])
         if not np.isfinite(step).all():
             break
+        trial = Pose(R_root=rotvec_to_matrix(step[:3]) @ pose.R_root, t_root=pose.t_root + step[3:6],
+                     q=pose.q + step[6:])
+        last = i == iterations - 1  # the last trial's Jacobian would not be used
         with np.errstate(all="ignore"):  # a wild trial step is simply rejected below
             trial_posed = kin.pose(trial.R_root, trial.t_root, trial.q)
-            r2, J2 = terms.evaluate(trial_posed, trial)
-            cost2 = float(r2 @ r2)
+            cost2, g2, H2 = terms.evaluate(trial_posed, trial, jacobian=not last)
         if np.isfinite(cost2) and cost2 < cost:
-            pose, posed, r, J, cost = trial, trial_posed, r2, J2, cost2
+            pose, posed, cost, g, H = trial, trial_posed, cost2, g2, H2
             lam = max(lam / 3.0, 1e-6)
         else:
             lam *= 10.0

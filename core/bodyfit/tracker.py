@@ -109,8 +109,8 @@ class BodyFitter:
         self._fixed_shape = shape
         self._limits = limits
         self._shape_every, self._window, self._max_cost = shape_every, shape_window, max_cost
-        self._world: list[Float] = []
-        self._vis: list[Float] = []
+        self._world_buf = np.zeros((shape_window, len(LANDMARKS), 3))
+        self._vis_buf = np.zeros((shape_window, len(LANDMARKS)))
         self._kin: Kinematics | None = Kinematics(shape) if shape is not None else None
         self._last: Pose | None = None
         self._last_t: float | None = None
@@ -182,15 +182,19 @@ class BodyFitter:
         return self.missing(t, reason)
 
     def _update_shape(self, obs: Observation) -> None:
+        """Keep the world landmarks of the last ``shape_window`` frames and re-estimate the
+        dimensions every ``shape_every`` frames while fewer than ``shape_window / 6`` frames
+        were seen, every ``10 x shape_every`` after that (refined slowly; cheap per frame)."""
         if self._fixed_shape is not None:
             return
-        self._world.append(obs.world)
-        self._vis.append(obs.visibility)
-        if len(self._world) > self._window:
-            del self._world[0], self._vis[0]
+        slot = self._frames % self._window
+        self._world_buf[slot] = obs.world
+        self._vis_buf[slot] = obs.visibility
         self._frames += 1
-        if self._kin is not None and self._frames % self._shape_every:
+        every = self._shape_every if self._frames < self._window // 6 else 10 * self._shape_every
+        if self._kin is not None and self._frames % every:
             return
-        shape = estimate_shape(np.stack(self._world), np.stack(self._vis))
+        n = min(self._frames, self._window)
+        shape = estimate_shape(self._world_buf[:n], self._vis_buf[:n])
         if shape is not None and (self._kin is None or shape != self._kin.shape):
             self._kin = Kinematics(shape)

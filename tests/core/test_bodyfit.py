@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 from core.bodyfit import BodyFitter, BodyShape, fit_sequence, observation
-from core.bodyfit.kinematics import Kinematics, rotvec_to_matrix
-from core.bodyfit.skeleton import CAM_FROM_REST, DOFS, MARKERS, N_DOF, SEGMENTS
+from core.bodyfit.kinematics import Kinematics, elementary, rotvec_to_matrix
+from core.bodyfit.skeleton import CAM_FROM_REST, DOFS, MARKERS, N_DOF, PARENT, SEGMENTS
 from core.bodyfit.solver import Camera
 from core.extractor import extract_batch
 from core.filters import FilterSpec
@@ -198,3 +198,21 @@ def test_bad_landmark_arrays_are_rejected_with_the_shape_expected() -> None:
         observation(np.zeros((32, 2)), np.zeros((33, 3)), np.ones(33), (640, 480))
     with pytest.raises(ValueError, match=r"image size: expected positive pixels"):
         observation(np.zeros((33, 2)), np.zeros((33, 3)), np.ones(33), (0, 480))
+
+
+def test_the_batched_kinematics_match_the_joint_by_joint_definition() -> None:
+    rng = np.random.default_rng(1)
+    kin = Kinematics(TRUE_SHAPE)
+    R0, t0, q = rotvec_to_matrix(rng.normal(size=3)), np.array([0.0, 0.1, 2.5]), rng.normal(size=len(DOFS))
+    posed = kin.pose(R0, t0, q)
+    offsets = TRUE_SHAPE.joint_offsets()
+    R, origin = [R0], [t0]
+    for s in range(1, len(SEGMENTS)):  # R_child = R_parent Rz Rx Ry, the DOFs in Z, X, Y order
+        p = PARENT[s]
+        Rs = R[p]
+        for k in [k for k, d in enumerate(DOFS) if d.segment == s]:
+            Rs = Rs @ elementary(DOFS[k].axis, q[k])
+        R.append(Rs)
+        origin.append(origin[p] + R[p] @ offsets[s])
+    np.testing.assert_allclose(posed.R, np.stack(R), atol=1e-12)
+    np.testing.assert_allclose(posed.origin, np.stack(origin), atol=1e-12)
