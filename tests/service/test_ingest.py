@@ -217,6 +217,8 @@ BAD_HELLOS: list[tuple[str, Any, str]] = [
      "unknown field"),
     ("landmarks for a body-model table", {"type": "hello", "protocol": 1, "kind": "landmarks",
                                           "table": "soma_gemx"}, "landmark rig"),
+    ("the fit's table without an image size", {"type": "hello", "protocol": 1, "kind": "landmarks",
+                                               "table": "mediapipe_fit"}, "needs image_size"),
     ("a bad stream name", soma_hello(stream="../x"), "stream:"),
     ("not JSON", "{hello", "not JSON"),
     ("binary", b"\x81\xa4type\xa5hello", "as a text message"),
@@ -251,15 +253,47 @@ def test_oversize_messages_close_with_1009_and_a_taken_name_with_1013(server: tu
         assert ready["type"] == "ready"
 
 
-def test_landmarks_ingest_returns_the_posed_angles(server: tuple[str, FastAPI]) -> None:
+IMAGE_SIZE = (640, 480)
+
+
+def image_of(world: np.ndarray, size: tuple[int, int] = IMAGE_SIZE, visibility: float = 0.9) -> bytes:
+    """The ``image`` of a frame consistent with ``world`` [33, 3] (hip-centred, MediaPipe's camera
+    axes): the figure 3 m in front of a pinhole camera (the fit's default intrinsics, ``f`` 0.9 x
+    the longer side), normalised by ``size``, with ``visibility`` as the third column."""
+    w, h = size
+    f = 0.9 * max(w, h)
+    at = np.asarray(world, dtype=np.float64) + np.array([0.0, 0.1, 3.0])
+    pixels = f * at[:, :2] / at[:, 2:] + np.array([w / 2, h / 2])
+    return np.column_stack([pixels / np.array([w, h]), np.full(len(at), visibility)]).astype("<f4").tobytes()
+
+
+LANDMARK_METHODS = {  # method -> (hello, image of a figure, table)
+    "rig": ({"type": "hello", "protocol": 1, "kind": "landmarks"},
+            lambda world: np.full(99, 0.5, dtype="<f4").tobytes(), "mediapipe_landmarks"),
+    "fit": ({"type": "hello", "protocol": 1, "kind": "landmarks", "image_size": list(IMAGE_SIZE)},
+            image_of, "mediapipe_fit"),
+}
+
+
+@pytest.mark.parametrize("method", sorted(LANDMARK_METHODS))
+def test_landmarks_ingest_returns_the_posed_angles(server: tuple[str, FastAPI], method: str) -> None:
+    """Without ``image_size`` the landmark rig (the ready says why), with it the body-model fit:
+    both read the stick figure's angles (the rig exactly, the fit within a degree)."""
     addr, _ = server
-    hello = {"type": "hello", "protocol": 1, "kind": "landmarks", "image_size": [640, 480]}
+    hello, image, table = LANDMARK_METHODS[method]
     with open_ingest(addr, hello) as (ws, ready):
-        _landmarks(ws, ready)
+        assert ready["table"]["id"] == table and ready["method"] == method
+        if method == "rig":
+            assert "no image_size" in ready["method_reason"] and "no image_size" in ready["warning"]
+            assert ready["estimator"] == "browser-mediapipe"
+        else:
+            assert "image_size given" in ready["method_reason"] and "no image_size" not in ready["warning"]
+            assert ready["estimator"] == "browser-mediapipe-fit"
+        _landmarks(ws, ready, image)
 
 
-def _landmarks(ws: ClientConnection, ready: dict[str, Any]) -> None:
-    assert ready["type"] == "ready" and ready["table"]["id"] == "mediapipe_landmarks"
+def _landmarks(ws: ClientConnection, ready: dict[str, Any], image: Any) -> None:
+    assert ready["type"] == "ready"
     assert "NOT VALIDATED" in ready["warning"]
     names = [c["name"] for c in ready["channels"]]
     poses = [({"hip_flex_r": 35.0, "knee_flex_r": 50.0}, {"hip_flexion_r": 35.0, "knee_angle_r": 50.0}),
@@ -269,23 +303,25 @@ def _landmarks(ws: ClientConnection, ready: dict[str, Any]) -> None:
         figure = stick_figure(30.0, **pose)
         for k in range(30):
             t += 1 / 30
-            ws.send(landmark_frame(t, figure, image=np.full(99, 0.5, dtype="<f4").tobytes()))
+            ws.send(landmark_frame(t, figure, image=image(figure)))
             if i == k == 0:  # its own stream's hello first, as a viewer gets it
                 assert json.loads(ws.recv(timeout=10))["stream"] == ready["stream"]
             last = next_frame(ws)
-            assert last["valid"]
+            assert last["valid"], last["reason"]
         for name, value in expected.items():
             assert last["angles"][names.index(name)] == pytest.approx(value, abs=1.0), name
-    bad = [(landmark_frame(t + 1, stick_figure() * np.nan), "non-finite"),
-           (landmark_frame(t + 1, np.zeros((33, 3))), "degenerate landmarks"),
-           (landmark_frame(t + 1, stick_figure() * 500), "not pixels"),
-           (landmark_frame(t + 1, stick_figure()[:32]), "expected 396 bytes"),
-           (landmark_frame(t + 1, stick_figure(), visibility=b"\x00" * 12), "visibility"),
-           (landmark_frame(t, stick_figure()), "not after")]
+    neutral = stick_figure()
+    bad = [(landmark_frame(t + 1, neutral * np.nan, image=image(neutral)), "non-finite"),
+           (landmark_frame(t + 1, neutral * 500, image=image(neutral)), "not pixels"),
+           (landmark_frame(t + 1, neutral[:32], image=image(neutral)), "expected 396 bytes"),
+           (landmark_frame(t + 1, neutral, visibility=b"\x00" * 12, image=image(neutral)), "visibility"),
+           (landmark_frame(t, neutral, image=image(neutral)), "not after")]
+    if ready["method"] == "rig":  # the fit judges degenerate world landmarks itself (a missing frame)
+        bad.append((landmark_frame(t + 1, np.zeros((33, 3))), "degenerate landmarks"))
     for message, reason in bad:
         ws.send(message)
         assert reason in next_text(ws, "error")["reason"]
-    ws.send(landmark_frame(t + 1, stick_figure()))
+    ws.send(landmark_frame(t + 1, neutral, image=image(neutral)))
     assert next_frame(ws)["valid"]
     ws.send(msgpack.packb({"t": t + 2, "world": None}))  # the browser found nobody
     assert not next_frame(ws)["valid"]

@@ -1,5 +1,7 @@
 """Sans-I/O checks of one ingest frame: ``RotationDecoder`` and ``LandmarkDecoder`` turn a msgpack
 message into a ``RotationFrame`` or raise ``FrameError`` with the reason sent back to the client.
+``LandmarkDecoder`` turns landmarks into rotations by the body-model fit (one ``BodyFitter`` per
+connection, about 2 ms a frame, on the caller's thread) or the landmark rig.
 
 Conventions: ``t`` is float64 seconds, finite, within ``MAX_TIME_S`` of zero and at least
 ``MIN_STEP_S`` (1 ms) after the previous accepted frame's, so that the stream's rate (at most
@@ -21,6 +23,7 @@ import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
+from core.bodyfit import BodyFitter, observation
 from core.rig.landmark_rig import LANDMARKS, SEGMENTS, rig_confidence, rig_rotations
 from core.rotations import inspect_rotations, orthonormalize
 from service.frames import RotationFrame, StreamInfo
@@ -166,26 +169,38 @@ class RotationDecoder:
 
 
 class LandmarkDecoder:
-    """Validates ``landmarks`` frames and applies the landmark rig (as the server's camera does).
+    """Validates ``landmarks`` frames and turns them into segment rotations as the server's camera
+    does: by the body-model fit (``fit=True``: ``core.bodyfit``, needs ``info.image_size``) or the
+    landmark rig.
 
     ``{"t", "world": bin float32 [33*3] | null, "visibility": bin float32 [33], "image": bin
-    float32 [33*3]}``; ``world`` null is a frame where the client found no person.
+    float32 [33*3]}``; ``world`` null is a frame where the client found no person (the fit then
+    starts afresh). The fit needs ``image`` (normalised x, y, visibility; pixels with the image
+    size) with every ``world``, and a visibility: ``visibility``, else the image's third column. A
+    frame the fit cannot use (not converged, body dimensions not yet known) goes on as a missing
+    frame with the fit's reason (degenerate world landmarks too: the fit judges them, where the rig
+    refuses them); only a frame that breaks the protocol is a ``FrameError``.
     """
 
     N = len(LANDMARKS)
 
-    def __init__(self, info: StreamInfo) -> None:
+    def __init__(self, info: StreamInfo, *, fit: bool = False) -> None:
+        if fit and info.image_size is None:
+            raise ValueError("LandmarkDecoder: the body-model fit needs the stream's image_size")
         self.info = info
         self.last_t = -math.inf
-        self.repaired = 0  # the rig's rotations are exact: nothing to repair
+        self.repaired = 0  # the rig's and the fit's rotations are exact: nothing to repair
         w, h = info.image_size or (1, 1)  # no image size: keypoints stay normalised (a 1x1 image)
         self._scale = np.array([w, h, 1.0])
+        self.fitter: BodyFitter | None = BodyFitter() if fit else None
 
     def decode(self, message: bytes | str) -> RotationFrame:
         doc = unpack_map(message, ("t", "world"))
         t = read_time(doc["t"], self.last_t)
         if doc["world"] is None:
             self.last_t = t
+            if self.fitter is not None:
+                self.fitter.reset()
             return RotationFrame.missing(self.info, t, _client_reason(doc.get("reason"), "no person found"))
         world = read_floats(doc["world"], 3 * self.N, "world", f"[{self.N}, 3]").reshape(self.N, 3)
         far = float(np.abs(world).max())
@@ -193,18 +208,20 @@ class LandmarkDecoder:
             raise FrameError(f"world: a landmark {far:.3g} from the hip centre; expected MediaPipe world "
                              f"landmarks in metres (not pixels)")
         vis = doc.get("visibility")
-        confidence = None
+        visibility = None
         if vis is not None:
             visibility = read_floats(vis, self.N, "visibility", f"[{self.N}]")
             if not ((visibility >= 0.0) & (visibility <= 1.0)).all():
                 raise FrameError("visibility: expected values in 0..1")
-            confidence = rig_confidence(visibility)
         image = doc.get("image")
         keypoints = None
         if image is not None:
             normalised = read_floats(image, 3 * self.N, "image", f"[{self.N}, 3]",
                                      _IMAGE_RANGE).reshape(self.N, 3)
             keypoints = normalised * self._scale
+        if self.fitter is not None:
+            return self._fitted(t, world, visibility, keypoints)
+        confidence = None if visibility is None else rig_confidence(visibility)
         R = rig_rotations(world)
         bad = np.flatnonzero(~np.isfinite(R).all(axis=(1, 2)))
         if len(bad):
@@ -213,3 +230,28 @@ class LandmarkDecoder:
         self.last_t = t
         return RotationFrame(info=self.info, t=t, R=R, root=None, keypoints=keypoints,
                              confidence=confidence)
+
+    def _fitted(self, t: float, world: Float, visibility: Float | None, keypoints: Float | None
+                ) -> RotationFrame:
+        """The fit's frame at ``t`` (``keypoints``: the image landmarks in pixels, visibility)."""
+        assert self.fitter is not None and self.info.image_size is not None
+        if keypoints is None:
+            raise FrameError(f"image: required with world in this stream: the body-model fit (the hello gave "
+                             f"image_size) needs MediaPipe's image landmarks, a bin of {self.N} * 3 float32 "
+                             f"(normalised x, y, visibility), in every frame with a person")
+        if visibility is None:
+            visibility = keypoints[:, 2]
+            if not ((visibility >= 0.0) & (visibility <= 1.0)).all():
+                raise FrameError("image: expected its third column (visibility, used as no visibility was "
+                                 "sent) in 0..1")
+        obs = observation(keypoints[:, :2], world, visibility, self.info.image_size)
+        try:
+            fit = self.fitter.fit(t, obs)
+        except np.linalg.LinAlgError:  # a singular step: a failed fit, not a server fault
+            self.fitter.reset()
+            fit = BodyFitter.missing(t, "the fit failed (a singular step)")
+        self.last_t = t
+        if not fit.valid:
+            return RotationFrame.missing(self.info, t, fit.reason)
+        return RotationFrame(info=self.info, t=t, R=fit.R, root=fit.root, keypoints=keypoints,
+                             confidence=rig_confidence(visibility))

@@ -5,7 +5,10 @@ A valid ingest hello becomes an ``IngestSetup``: the stream's kind (``rotations`
 ``landmarks``), an optional stream name, its ``StreamInfo`` and its table. The table must be a
 shipped one (an id, never a path); a named skeleton must be the table's body model; the
 segments, rest pose and up axis must be what the extractor accepts (``AngleExtractor``'s own
-construction checks). Landmark streams go through the landmark rig (``RIG_SKELETON``).
+construction checks). Landmark streams go through the body-model fit (``core.bodyfit``, table
+``FIT_TABLE``) when the hello gives ``image_size`` (the fit needs the image landmarks in pixels),
+as the server's camera does; without it, or with a landmark-rig table named, through the landmark
+rig (``RIG_SKELETON``); ``IngestSetup.method`` and ``method_reason`` say which and why.
 docs/protocol.md ("Ingest", "Browser camera") is the reference for clients.
 
 Neither parser raises anything but ``HelloError``, whatever the text: JSON nested too deeply
@@ -35,14 +38,21 @@ from service.frames import StreamInfo
 from service.server.ingest.decoders import is_number
 from service.server.protocol import PROTOCOL_VERSION
 
-__all__ = ["CLOSE_POLICY", "RIG_SKELETON", "RIG_TABLE", "HelloError", "IngestSetup", "Kind",
-           "parse_camera_hello", "parse_hello"]
+__all__ = ["CLOSE_POLICY", "FIT_BODY_MODEL", "FIT_SKELETON", "FIT_TABLE", "RIG_SKELETON", "RIG_TABLE",
+           "HelloError", "IngestSetup", "Kind", "Method", "parse_camera_hello", "parse_hello"]
 
 CLOSE_POLICY = 1008  # a refused hello or access
 Float = NDArray[np.float64]
 Kind = Literal["rotations", "landmarks"]
-#: The rig's stream layout: what a ``landmarks`` connection (and the browser camera) produces.
+Method = Literal["fit", "rig"]  # how a landmarks stream becomes segment rotations
+#: The rig's stream layout: what a ``landmarks`` connection without ``image_size`` (and the browser
+#: camera) produces.
 RIG_SKELETON, RIG_TABLE = "MediaPipeRig", "mediapipe_landmarks"
+#: The body-model fit's layout (as the server camera's ``mediapipe_fit`` estimator): what a
+#: ``landmarks`` connection with ``image_size`` produces. ``FIT_SKELETON`` is the skeleton file.
+FIT_BODY_MODEL, FIT_SKELETON, FIT_TABLE = "MediaPipeFit", "mediapipe_fit", "mediapipe_fit"
+NO_IMAGE_SIZE = ("landmark rig: the hello gave no image_size, which the body-model fit needs (send "
+                 "image_size [width, height] and each frame's image landmarks for the fit)")
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 _SEGMENT = re.compile(r"[^\x00-\x1f]{1,64}")
 _SHOWN = 60  # characters of a client's value quoted in a reason
@@ -60,12 +70,18 @@ class HelloError(ValueError):
 
 @dataclass(frozen=True, slots=True)
 class IngestSetup:
-    """What a valid hello declared: the stream's layout and its table."""
+    """What a valid hello declared: the stream's layout and its table; for ``landmarks``, the
+    ``method`` (body-model fit or landmark rig) and why (``method_reason``, a sentence for the
+    client's ``ready``); ``notice`` is a warning for the client (the fit not used for want of
+    ``image_size``), or None."""
 
     kind: Kind
     name: str | None
     info: StreamInfo
     table: Table
+    method: Method | None = None
+    method_reason: str | None = None
+    notice: str | None = None
 
 
 _HELLO_KEYS: dict[str, frozenset[str]] = {
@@ -132,17 +148,10 @@ def parse_hello(text: str, *, max_segments: int = 256) -> IngestSetup:
     if not (isinstance(estimator, str) and _NAME.fullmatch(estimator)):
         raise HelloError(f"estimator: expected a short name (letters, digits, '_', '.', '-'), got "
                          f"{_show(estimator)}")
-    table = _hello_table(doc.get("table") or (RIG_TABLE if kind == "landmarks" else None))
-    body_model = _hello_skeleton(doc.get("skeleton"), table)
     if kind == "landmarks":
-        if body_model != RIG_SKELETON:
-            raise HelloError(f"table: {table.id!r} is for body model {body_model}; landmark frames go "
-                             f"through the landmark rig ({RIG_SKELETON}), e.g. table {RIG_TABLE!r}")
-        size = _image_size(doc.get("image_size"))
-        info = StreamInfo(estimator=estimator, skeleton=body_model, table=table.id, segments=SEGMENTS,
-                          keypoint_names=LANDMARKS, image_size=size)
-        _check_layout(table, info)
-        return IngestSetup(kind="landmarks", name=name, info=info, table=table)
+        return _landmark_setup(doc, name, estimator)
+    table = _hello_table(doc.get("table"))
+    body_model = _hello_skeleton(doc.get("skeleton"), table)
     segments = _segments(doc.get("segments"), max_segments)
     rest = _rest(doc.get("rest"), len(segments))
     up = _up(doc.get("up"))
@@ -150,6 +159,39 @@ def parse_hello(text: str, *, max_segments: int = 256) -> IngestSetup:
                       rest=rest, up=up)
     _check_layout(table, info)
     return IngestSetup(kind="rotations", name=name, info=info, table=table)
+
+
+def _landmark_setup(doc: dict[str, Any], name: str | None, estimator: str) -> IngestSetup:
+    """A ``landmarks`` hello's setup: the fit when ``image_size`` is given (unless a rig table is
+    named), else the rig; the estimator's name gains ``-fit`` for the fit."""
+    size = _image_size(doc.get("image_size"))
+    named = doc.get("table")
+    table = _hello_table(named or (FIT_TABLE if size is not None else RIG_TABLE))
+    body_model = _hello_skeleton(doc.get("skeleton"), table)
+    if body_model == FIT_BODY_MODEL:
+        if size is None:
+            raise HelloError(f"table: {table.id!r} is the body-model fit's, which needs image_size [width, "
+                             f"height] (the image landmarks are normalised to it); send image_size, or use "
+                             f"the landmark rig's table {RIG_TABLE!r}")
+        fitted = estimator if estimator.endswith("-fit") else f"{estimator}-fit"
+        info = StreamInfo(estimator=fitted, skeleton=FIT_SKELETON, table=table.id, segments=SEGMENTS,
+                          keypoint_names=LANDMARKS, image_size=size)
+        _check_layout(table, info)
+        return IngestSetup(kind="landmarks", name=name, info=info, table=table, method="fit",
+                           method_reason="image_size given: the body-model fit on the image and world "
+                                         "landmarks (core.bodyfit, as the server's camera)")
+    if body_model != RIG_SKELETON:
+        raise HelloError(f"table: {table.id!r} is for body model {body_model}; landmark frames go through "
+                         f"the body-model fit ({FIT_BODY_MODEL}, table {FIT_TABLE!r}, with image_size) or "
+                         f"the landmark rig ({RIG_SKELETON}, e.g. table {RIG_TABLE!r})")
+    info = StreamInfo(estimator=estimator, skeleton=body_model, table=table.id, segments=SEGMENTS,
+                      keypoint_names=LANDMARKS, image_size=size)
+    _check_layout(table, info)
+    if size is None:
+        return IngestSetup(kind="landmarks", name=name, info=info, table=table, method="rig",
+                           method_reason=NO_IMAGE_SIZE, notice=NO_IMAGE_SIZE)
+    return IngestSetup(kind="landmarks", name=name, info=info, table=table, method="rig",
+                       method_reason=f"table {table.id!r} is the landmark rig's (named in the hello)")
 
 
 @_refusing

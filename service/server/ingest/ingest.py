@@ -10,10 +10,13 @@
   connection stays up. ``seq`` is the server's count of the client's messages after the hello
   (from 0, text messages included), so a message that cannot be parsed at all has one too. A
   message over the size limit closes it with 1009.
-- Kind ``landmarks`` (a browser running MediaPipe itself) goes through the server's landmark
-  rig, as the server's own camera does, and the angle frames come back on the same socket (it is
-  a subscriber of its own stream). Both kinds get an ``ack`` with counters at most once per
-  ``ack_interval_s`` when something changed (``link.run_link``).
+- Kind ``landmarks`` (a browser running MediaPipe itself) goes through the server's body-model
+  fit when the hello gives ``image_size`` (one ``BodyFitter`` per connection), as the server's own
+  camera does, else through the landmark rig (the ``ready`` says which and why: ``method``,
+  ``method_reason``); the angle frames come back on the same socket (it is a subscriber of its
+  own stream). Frames are decoded (and fitted, about 2 ms) on the event loop, one at a time.
+  Both kinds get an ``ack`` with counters at most once per ``ack_interval_s`` when something
+  changed (``link.run_link``).
 - An invite's connection may send ``{"type": "finish"}`` (text, the patient's "Finish" button):
   its session is stopped and summarised and the connection closed with 1000. Without it, a closed
   connection leaves the session waiting for the same invite to reconnect (``link`` module).
@@ -84,11 +87,13 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
     stream = LiveStream(stream_id, None, extractor=stream_extractor(rt))
     link = link_for(setup.kind, stream_id, access)
     decoder: RotationDecoder | LandmarkDecoder = (
-        LandmarkDecoder(setup.info) if setup.kind == "landmarks" else RotationDecoder(setup.info))
+        LandmarkDecoder(setup.info, fit=setup.method == "fit") if setup.kind == "landmarks"
+        else RotationDecoder(setup.info))
     # landmark clients get their own angle frames back: they subscribe to their stream
     sub = stream.broadcaster.subscribe("msgpack") if setup.kind == "landmarks" else Subscriber("msgpack", 16)
     hub.register(link, stream)
-    log.info("ingest %s (%s, table %s) opened by %s", stream_id, setup.kind, setup.table.id, access.actor)
+    log.info("ingest %s (%s%s, table %s) opened by %s", stream_id, setup.kind,
+             f" by the {setup.method}" if setup.method else "", setup.table.id, access.actor)
 
     async def receive_loop() -> Outcome:
         while True:
@@ -122,7 +127,9 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
 
     try:
         await websocket.send_text(ready_message(setup.kind, stream, setup.info, setup.table,
-                                                cfg.max_message_bytes, cfg.ack_interval_s))
+                                                cfg.max_message_bytes, cfg.ack_interval_s,
+                                                method=setup.method, method_reason=setup.method_reason,
+                                                notice=setup.notice))
         await run_link(websocket, link, sub, stream.broadcaster, receive_loop, cfg.ack_interval_s, hub=hub)
     except Exception:  # the client went away mid-send, or a bug: log, never take the server down
         log.debug("ingest %s ended with an exception", stream_id, exc_info=True)

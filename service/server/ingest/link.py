@@ -262,15 +262,21 @@ def stream_extractor(rt: Runtime, table: str | None = None) -> StreamExtractor:
 
 
 def ready_message(setup_kind: str, stream: LiveStream, info: StreamInfo, table: Table,
-                  limit: int, ack_interval_s: float) -> str:
-    """``ready``: the stream id, its channels and table as a viewer's hello gives them, limits."""
+                  limit: int, ack_interval_s: float, *, method: str | None = None,
+                  method_reason: str | None = None, notice: str | None = None) -> str:
+    """``ready``: the stream id, its channels and table as a viewer's hello gives them, limits;
+    for landmarks, ``method`` ("fit" or "rig") and ``method_reason``; ``notice`` joins the
+    table's ``warning`` (or is it)."""
     hello = json.loads(hello_message(stream_id=stream.id, info=info, table=table, channels=table.channels,
                                      filter=None, nominal_rate_hz=None))
     doc = {"type": "ready", "protocol": PROTOCOL_VERSION, "stream": stream.id, "kind": setup_kind,
            "channels": hello["channels"], "table": hello["table"], "estimator": info.estimator,
            "max_message_bytes": limit, "ack_interval_s": ack_interval_s}
-    if "warning" in hello:
-        doc["warning"] = hello["warning"]
+    if method is not None:
+        doc |= {"method": method, "method_reason": method_reason}
+    warnings = [w for w in (hello.get("warning"), notice) if w]
+    if warnings:
+        doc["warning"] = "; ".join(warnings)
     return json.dumps(doc)
 
 
