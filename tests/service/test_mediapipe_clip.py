@@ -1,4 +1,5 @@
-"""MediaPipe Pose + the landmark rig + the extractor on the bundled clip of a real person walking.
+"""MediaPipe Pose + the landmark rig or the body-model fit + the extractor on the bundled clip of
+a real person walking.
 
 The clip (service/assets/demo_walk.md): a woman walks to the right (frames ~10-85), turns, and
 walks back (~95-150); a man stands on a box in the background. MediaPipe's side-view depth is
@@ -18,6 +19,7 @@ from scipy.signal import find_peaks
 from core.io.motfile import read_mot
 from core.io.recording import load_recording
 from service.capture.estimators.mediapipe import MediaPipePoseEstimator
+from service.capture.estimators.mediapipe_fit import MediaPipeFitEstimator
 from service.capture.worker import DEMO_CLIP
 from service.cli.process import ProcessResult, process_file
 
@@ -26,10 +28,15 @@ WALK = slice(10, 150)
 FPS = 30.0
 
 
-@pytest.fixture(scope="module")
-def result() -> ProcessResult:
-    with MediaPipePoseEstimator() as estimator:
-        return process_file(DEMO_CLIP, estimator)
+@pytest.fixture(scope="module", params=["rig", "fit offline", "fit live"])
+def result(request: pytest.FixtureRequest) -> ProcessResult:
+    """The whole clip through the rig, the offline fit (the `service process` default) and the
+    causal fit."""
+    if request.param == "rig":
+        with MediaPipePoseEstimator() as estimator:
+            return process_file(DEMO_CLIP, estimator)
+    with MediaPipeFitEstimator() as fit:
+        return process_file(DEMO_CLIP, fit, mode=request.param.split()[1])
 
 
 def channel(result: ProcessResult, name: str) -> np.ndarray:
@@ -92,3 +99,8 @@ def test_the_command_line_names_a_bad_input(tmp_path: Path) -> None:
                           "--out", str(tmp_path / "x.txt")], cwd=ROOT, capture_output=True, text=True,
                          timeout=60)
     assert run.returncode == 2 and "expected a .mot or .csv" in run.stderr
+
+
+def test_an_unknown_processing_mode_is_refused() -> None:
+    with MediaPipeFitEstimator() as fit, pytest.raises(ValueError, match="mode: expected one of"):
+        process_file(DEMO_CLIP, fit, mode="batch")
