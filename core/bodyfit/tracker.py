@@ -69,11 +69,14 @@ def observation(image: ArrayLike, world: ArrayLike, visibility: ArrayLike, image
 def initial_pose(obs: Observation, shape: BodyShape) -> Pose | None:
     """A starting pose from the landmark rig's rotations and the torso's apparent size."""
     R_rig = rig_rotations(obs.world)
-    if not np.isfinite(R_rig).all():
+    if not np.isfinite(R_rig[:2]).all():  # pelvis and torso: hips and shoulders
         return None
     R_cam = RIG_FROM_MEDIAPIPE.T @ R_rig  # rig world -> camera axes
     q = np.zeros(len(DOFS))
     for s in range(1, len(SEGMENTS)):
+        if not np.isfinite(R_cam[s]).all():  # a limb the rig cannot build: start it at rest
+            R_cam[s] = R_cam[PARENT[s]]
+            continue
         local = R_cam[PARENT[s]].T @ R_cam[s]
         zxy = _zxy(local)
         for k, d in enumerate(DOFS):

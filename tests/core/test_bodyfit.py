@@ -216,3 +216,15 @@ def test_the_batched_kinematics_match_the_joint_by_joint_definition() -> None:
         origin.append(origin[p] + R[p] @ offsets[s])
     np.testing.assert_allclose(posed.R, np.stack(R), atol=1e-12)
     np.testing.assert_allclose(posed.origin, np.stack(origin), atol=1e-12)
+
+
+def test_a_missing_limb_landmark_does_not_stop_the_fit_and_a_missing_torso_is_named() -> None:
+    images, worlds, _, _ = scene(squat, 60.0, seed=5)
+    vis = _visibility()
+    image, world = images[0].copy(), worlds[0].copy()
+    image[27], world[27] = np.nan, np.nan  # the left ankle, lost
+    fitted = BodyFitter().fit(0.0, observation(image, world, vis, (W, H)))
+    assert fitted.valid and np.isfinite(fitted.R).all(), fitted.reason
+    image[[11, 12]], world[[11, 12]] = np.nan, np.nan  # both shoulders
+    lost = BodyFitter(shape=TRUE_SHAPE).fit(0.0, observation(image, world, vis, (W, H)))
+    assert not lost.valid and "torso" in lost.reason
