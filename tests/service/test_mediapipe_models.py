@@ -19,7 +19,7 @@ from service.capture.estimators import Estimator, EstimatorError, create_estimat
 from service.capture.estimators import mediapipe as mediapipe_module
 from service.capture.estimators.mediapipe import model_path
 from service.capture.worker import DEMO_CLIP
-from service.estimator_spec import EstimatorSpecError, parse_mediapipe
+from service.estimator_spec import EstimatorSpecError, MediaPipeSpec, parse_mediapipe, parse_mediapipe_spec
 from service.frames import ImageFrame, RotationFrame
 from service.server.sessions.recording import _model_version
 
@@ -201,3 +201,24 @@ def test_a_missing_model_file_names_scripts_setup(spec: str, tmp_path: Path,
     with pytest.raises(EstimatorError, match="scripts/setup") as info:
         create_estimator(spec)
     assert str(tmp_path / "not-installed") in str(info.value), "the message says where it looked"
+
+
+@pytest.mark.parametrize(("arg", "expected"), [
+    ("", MediaPipeSpec()),
+    ("heavy:focal=1.2", MediaPipeSpec(model="heavy", focal_factor=1.2)),
+    ("focal=0.63", MediaPipeSpec(focal_factor=0.63)),
+    ("lite:rig", MediaPipeSpec(model="lite", rig=True)),
+])
+def test_the_fit_s_focal_length_is_part_of_the_spec(arg: str, expected: MediaPipeSpec) -> None:
+    assert parse_mediapipe_spec(arg) == expected
+
+
+@pytest.mark.parametrize(("arg", "message"), [
+    ("focal=0.1", r"focal: expected a factor of the image's longer side in \[0.2, 5\], got '0.1'"),
+    ("focal=wide", r"got 'wide'"),
+    ("rig:focal=1", "focal applies to the body-model fit, not to the rig"),
+    ("focal=1:focal=2", "optionally followed by"),
+])
+def test_a_bad_focal_length_is_refused_with_the_reason(arg: str, message: str) -> None:
+    with pytest.raises(EstimatorSpecError, match=message):
+        parse_mediapipe_spec(arg)

@@ -5,14 +5,15 @@ the command line pass around:
 
 - ``mediapipe`` (default): MediaPipe Pose ``full`` through the body-model fit (``core.bodyfit``);
 - ``mediapipe:MODEL`` with MODEL ``lite``, ``full`` or ``heavy``; ``mediapipe:rig`` or
-  ``mediapipe:MODEL:rig``: the landmark rig instead of the fit (``core.rig``);
+  ``mediapipe:MODEL:rig``: the landmark rig instead of the fit (``core.rig``); ``:focal=F``:
+  the fit's focal length as F x the image's longer side (default 0.9);
 - ``onnx:PATH/TO/MANIFEST.json``: any ONNX body model.
 """
 
 from __future__ import annotations
 
 from service.capture.estimators.base import Estimator, EstimatorError
-from service.estimator_spec import EstimatorSpecError, parse_mediapipe
+from service.estimator_spec import EstimatorSpecError, parse_mediapipe, parse_mediapipe_spec
 
 __all__ = ["DEFAULT_ESTIMATOR", "Estimator", "EstimatorError", "create_estimator", "parse_mediapipe"]
 
@@ -24,14 +25,14 @@ def create_estimator(spec: str = DEFAULT_ESTIMATOR) -> Estimator:
     kind, _, arg = spec.partition(":")
     if kind == "mediapipe":
         try:
-            model, rig = parse_mediapipe(arg)
+            mp = parse_mediapipe_spec(arg)
         except EstimatorSpecError as e:
             raise EstimatorError(str(e)) from None
-        if rig:
+        if mp.rig:
             from service.capture.estimators.mediapipe import MediaPipePoseEstimator
-            return MediaPipePoseEstimator(model=model)
+            return MediaPipePoseEstimator(model=mp.model)
         from service.capture.estimators.mediapipe_fit import MediaPipeFitEstimator
-        return MediaPipeFitEstimator(model=model)
+        return MediaPipeFitEstimator(model=mp.model, focal_factor=mp.focal_factor)
     if kind == "onnx" and arg:
         from service.capture.estimators.onnx.estimator import OnnxEstimator
         return OnnxEstimator(arg)
