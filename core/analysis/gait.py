@@ -18,8 +18,30 @@ clock. Definitions (foot contacts are not observed, so everything rests on the k
   ``contact_window`` of a stride after the swing peak. Cycles whose stride is not kept are
   dropped. Each channel of that side (and every central channel) is resampled over each cycle
   to ``points`` samples (0-100 %) where it is finite throughout; mean and SD (ddof 1) per point.
-- *ROM per side*: the mean over that side's cycles of ``max - min`` within the cycle, for knee
-  and hip flexion. *Symmetry index* ``SI = 100 * |R - L| / ((R + L) / 2)`` (%; 0 = symmetric).
+- *usable cycle*: a gait cycle in which the side's knee flexion and hip flexion (those of the two
+  that are channels) are finite throughout. ``GaitSide.cycles`` counts them and is the one count
+  of cycles to show: the knee and hip waveforms and the ROM are over exactly these cycles (so
+  their ``Waveform.cycles`` equal it), and every other channel's waveform over those of them in
+  which it is finite too. ``GaitSide.detected_cycles`` counts all cycles found, holes or not.
+- *ROM per side*: the mean over that side's usable cycles of ``max - min`` within the cycle, for
+  knee and hip flexion. *Symmetry index* ``SI = 100 * |R - L| / ((R + L) / 2)`` (%; 0 = symmetric).
+- *symmetry check* (``symmetry_check``, ``GaitSummary.symmetry``): the symmetry indices are given
+  (not NaN) only when the data can support a left/right comparison, tested in this order:
+  1. both sides have a knee channel;
+  2. both sides have at least ``min_symmetry_cycles`` (5) usable cycles. A ROM is a mean over
+     cycles whose SD is several degrees even in healthy gait; from fewer than 5 cycles a side's
+     mean is too uncertain for a percentage, and a side with few cycles where the other has many
+     is a side the camera lost (occluded, far leg), not a finding. The message names the side:
+     "not enough data on the left: 2 usable cycles, 5 needed";
+  3. the two sides' stride times are within a factor ``max_stride_ratio`` (1.25) of each other.
+     A stride (contact to contact of one leg) holds one step of each leg, so over one walk both
+     legs have the same stride time, whatever the gait, a limp included (step times differ,
+     stride times do not). Stride times far apart mean that swings were missed on the slower
+     side (a missed swing doubles an interval): a detection failure, not asymmetry. 1.25 leaves
+     room for the few strides of a short walk-past and its gait initiation, and is well below
+     the 1.5-2 of missed swings. The message names the side with the longer stride.
+  Otherwise ``symmetry.assessed`` is False, ``symmetry.side`` names the side ("r" / "l", None for
+  both) and ``symmetry.message`` says why in plain words, and both indices are NaN.
 - *left-right phase*: the circular mean position of each left swing peak within the right
   stride around it, in 0..1 (0.5 for an alternating gait, near 0 or 1 when both knees flex
   together).
@@ -47,16 +69,19 @@ __all__ = [
     "GaitSide",
     "GaitSpec",
     "GaitSummary",
+    "SymmetryCheck",
     "Waveform",
     "analyse_gait",
     "looks_like_walking",
     "side_of",
+    "symmetry_check",
     "symmetry_index",
     "walking_speed",
 ]
 
 Float = NDArray[np.float64]
 SIDES = ("r", "l")
+SIDE_WORDS = {"r": "right", "l": "left"}
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -70,6 +95,8 @@ class GaitSpec:
     points: int = 101
     min_strides: int = 3  # per side, for ``looks_like_walking``
     max_gap_s: float = 1.0  # root: a longer hole splits the walk for the speed
+    min_symmetry_cycles: int = 5  # usable cycles per side for a symmetry index (module docstring)
+    max_stride_ratio: float = 1.25  # longer / shorter side stride time beyond which: detection failure
 
     def __post_init__(self) -> None:
         if not (0 <= self.min_swing_fraction < 1):
@@ -80,6 +107,10 @@ class GaitSpec:
             raise ValueError(f"gait points: expected >= 2, got {self.points}")
         if not (self.max_stride_s > 0 and self.max_gap_s > 0):
             raise ValueError("gait max_stride_s and max_gap_s: expected positive numbers")
+        if self.min_symmetry_cycles < 2:
+            raise ValueError(f"gait min_symmetry_cycles: expected >= 2, got {self.min_symmetry_cycles}")
+        if not self.max_stride_ratio > 1:
+            raise ValueError(f"gait max_stride_ratio: expected > 1, got {self.max_stride_ratio}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,12 +124,16 @@ class Waveform:
 
 @dataclass(frozen=True, slots=True)
 class GaitSide:
-    """One side's steps, strides, cycles, ROM (degrees) and cycle-normalised waveforms."""
+    """One side's steps, strides, cycles, ROM (degrees) and cycle-normalised waveforms.
+
+    ``cycles``: the usable cycles, those the knee and hip waveforms and the ROM are over (the one
+    count to show); ``detected_cycles``: all cycles found, with holes in the data or not."""
 
     side: str
     steps: int
     strides: int
     cycles: int
+    detected_cycles: int
     stride_time_s: float
     knee_rom_deg: float
     hip_rom_deg: float
@@ -108,9 +143,30 @@ class GaitSide:
 
 
 @dataclass(frozen=True, slots=True)
+class SymmetryCheck:
+    """Whether the walk supports a left/right comparison (the module docstring's rule).
+
+    ``reason``: "" when ``assessed``, else "missing_side", "too_few_cycles" or
+    "stride_mismatch"; ``side``: the side that lacks data or was mis-detected ("r" / "l"; None
+    when assessed or both lack data); ``message``: plain words for a report ("" when assessed).
+    ``cycles_right`` / ``cycles_left``: the usable cycles counted; ``min_cycles`` and
+    ``max_stride_ratio``: the thresholds applied."""
+
+    assessed: bool
+    reason: str
+    side: str | None
+    message: str
+    cycles_right: int
+    cycles_left: int
+    min_cycles: int
+    max_stride_ratio: float
+
+
+@dataclass(frozen=True, slots=True)
 class GaitSummary:
     """A walk: steps of both legs, cadence (steps/min), stride time (s), walking speed (m/s),
-    stride length (m), knee and hip ROM symmetry indices (%), and per side detail."""
+    stride length (m), knee and hip ROM symmetry indices (%; NaN unless ``symmetry.assessed``),
+    and per side detail."""
 
     steps: int
     cadence_steps_per_min: float
@@ -122,6 +178,7 @@ class GaitSummary:
     left_right_phase: float
     right: GaitSide | None
     left: GaitSide | None
+    symmetry: SymmetryCheck
 
 
 def side_of(name: str) -> str | None:
@@ -165,15 +222,17 @@ def _side(t: Float, x: Float, names: Sequence[str], sides: Sequence[str | None],
         stop = int(np.searchsorted(t, peaks[i] + spec.contact_window * stride, side="right"))
         window = knee[k + 1 : stop]
         contacts.append(k + 1 + int(np.nanargmin(window)) if np.isfinite(window).any() else -1)
-    cycles = [(contacts[i], contacts[i + 1]) for i in range(len(strides))
-              if kept[i] and 0 <= contacts[i] < contacts[i + 1]]
+    detected = [(contacts[i], contacts[i + 1]) for i in range(len(strides))
+                if kept[i] and 0 <= contacts[i] < contacts[i + 1]]
+    sagittal = [list(names).index(f"{j}_{side}") for j in ("knee_angle", "hip_flexion")
+                if f"{j}_{side}" in names]
+    cycles = [(a, b) for a, b in detected if np.isfinite(x[a : b + 1, sagittal]).all()]
     rom: dict[str, float] = {}
     for joint in ("knee_angle", "hip_flexion"):
         name = f"{joint}_{side}"
         if name in names:
             col = x[:, list(names).index(name)]
-            roms = [float(np.nanmax(col[a : b + 1]) - np.nanmin(col[a : b + 1])) for a, b in cycles
-                    if np.isfinite(col[a : b + 1]).any()]
+            roms = [float(col[a : b + 1].max() - col[a : b + 1].min()) for a, b in cycles]
             rom[joint] = float(np.mean(roms)) if roms else math.nan
     waves: dict[str, Waveform] = {}
     for j, (name, s) in enumerate(zip(names, sides, strict=True)):
@@ -190,6 +249,7 @@ def _side(t: Float, x: Float, names: Sequence[str], sides: Sequence[str | None],
         steps=len(peaks),
         strides=int(kept.sum()),
         cycles=len(cycles),
+        detected_cycles=len(detected),
         stride_time_s=typical,
         knee_rom_deg=rom.get("knee_angle", math.nan),
         hip_rom_deg=rom.get("hip_flexion", math.nan),
@@ -198,6 +258,50 @@ def _side(t: Float, x: Float, names: Sequence[str], sides: Sequence[str | None],
         waveforms=waves,
     )
     return result, strides[kept].tolist()
+
+
+def symmetry_check(right: GaitSide | None, left: GaitSide | None,
+                   spec: GaitSpec | None = None) -> SymmetryCheck:
+    """Whether ``right`` and ``left`` support a symmetry verdict: both present, each with at least
+    ``spec.min_symmetry_cycles`` usable cycles, stride times within ``spec.max_stride_ratio``
+    (the module docstring says why). The first rule that fails gives the reason and the words."""
+    spec = spec or GaitSpec()
+    need = spec.min_symmetry_cycles
+    counts = {"r": right.cycles if right else 0, "l": left.cycles if left else 0}
+
+    def no(reason: str, side: str | None, message: str) -> SymmetryCheck:
+        return SymmetryCheck(assessed=False, reason=reason, side=side, message=message,
+                             cycles_right=counts["r"], cycles_left=counts["l"], min_cycles=need,
+                             max_stride_ratio=spec.max_stride_ratio)
+
+    sides = {"r": right, "l": left}
+    absent = [s for s in SIDES if sides[s] is None]
+    if absent:
+        side = absent[0] if len(absent) == 1 else None
+        where = f"the {SIDE_WORDS[side]}" if side else "either side"
+        return no("missing_side", side, f"not enough data on {where}: no knee flexion channel")
+    short = [s for s in SIDES if counts[s] < need]
+    if len(short) == 1:
+        s = short[0]
+        n = counts[s]
+        return no("too_few_cycles", s, f"not enough data on the {SIDE_WORDS[s]}: {n} usable "
+                                       f"cycle{'' if n == 1 else 's'}, {need} needed")
+    if short:
+        return no("too_few_cycles", None, f"not enough data on either side: right {counts['r']}, "
+                                          f"left {counts['l']} usable cycles, {need} needed on each")
+    assert right is not None and left is not None
+    tr, tl = right.stride_time_s, left.stride_time_s
+    if not (math.isfinite(tr) and math.isfinite(tl) and tr > 0 and tl > 0):
+        return no("too_few_cycles", None, "not enough data: no stride time on one side")
+    if max(tr, tl) > spec.max_stride_ratio * min(tr, tl):
+        slow = "r" if tr > tl else "l"
+        words = SIDE_WORDS[slow]
+        return no("stride_mismatch", slow,
+                  f"detection failure on the {words}, not asymmetry: left stride {tl:.2f} s, right "
+                  f"{tr:.2f} s (more than {spec.max_stride_ratio:g} times apart; both legs share one "
+                  f"stride time, so swings were missed on the {words})")
+    return SymmetryCheck(assessed=True, reason="", side=None, message="", cycles_right=counts["r"],
+                         cycles_left=counts["l"], min_cycles=need, max_stride_ratio=spec.max_stride_ratio)
 
 
 def _phase(right: GaitSide, left: GaitSide, max_stride_s: float) -> float:
@@ -269,6 +373,7 @@ def analyse_gait(
             strides += kept
     right, left = per_side.get("r"), per_side.get("l")
     stride = float(np.mean(strides)) if strides else math.nan
+    check = symmetry_check(right, left, spec)
     speed = math.nan
     if root is not None:
         within = _walking_span(t_arr, per_side.values())
@@ -280,14 +385,15 @@ def analyse_gait(
         stride_time_s=stride,
         walking_speed_m_s=speed,
         stride_length_m=speed * stride,
-        knee_rom_symmetry_pct=math.nan if right is None or left is None
+        knee_rom_symmetry_pct=math.nan if right is None or left is None or not check.assessed
         else symmetry_index(right.knee_rom_deg, left.knee_rom_deg),
-        hip_rom_symmetry_pct=math.nan if right is None or left is None
+        hip_rom_symmetry_pct=math.nan if right is None or left is None or not check.assessed
         else symmetry_index(right.hip_rom_deg, left.hip_rom_deg),
         left_right_phase=math.nan if right is None or left is None
         else _phase(right, left, spec.max_stride_s),
         right=right,
         left=left,
+        symmetry=check,
     )
 
 
