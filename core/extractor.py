@@ -11,7 +11,11 @@ recording and gives the same numbers. Per frame and joint (parent P, child C, si
    time so that no channel jumps by 360 degrees, and a row goes back to the principal branch
    when a channel leaves its joint limits (``core.unwrap``, ``core.limits``);
 3. ``theta = s * (w . c) + delta`` per channel (``s`` the per-side sign);
-4. the causal filter of ``core.filters`` (Butterworth 6 Hz by default).
+4. the causal filter of ``core.filters`` (Butterworth 6 Hz by default);
+5. plausibility: a channel the joint limits list whose value (before or after the filter) lies
+   outside its range is blanked (NaN) and flagged (``AngleFrame.implausible``,
+   ``AngleSeries.implausible``); a value blanked before the filter is a missing sample to it,
+   so it never leaks into the neighbouring frames (``docs/conventions.md``, "Plausibility").
 
 Bad input never raises out of ``update``: the frame comes back with ``valid=False``, NaN angles
 and a ``reason``; the stream goes on. A stream that lacks a segment the table needs, or a bad
@@ -50,7 +54,8 @@ from core.rotations import (
 from core.tables import Channel, Table
 from core.unwrap import Bounds, BranchTracker, YawTracker, branch_series, yaw_series
 
-__all__ = ["AngleExtractor", "AngleFrame", "AngleSeries", "extract_batch", "joint_components"]
+__all__ = ["AngleExtractor", "AngleFrame", "AngleSeries", "Plausible", "blank_implausible", "extract_batch",
+           "joint_components"]
 
 Float = NDArray[np.float64]
 Bool = NDArray[np.bool_]
@@ -58,17 +63,24 @@ Bool = NDArray[np.bool_]
 
 @dataclass(frozen=True, slots=True)
 class AngleFrame:
-    """One output frame: ``angles [K]`` in degrees in ``channels`` order, NaN where undefined."""
+    """One output frame: ``angles [K]`` in degrees in ``channels`` order, NaN where undefined.
+
+    ``implausible``: the indices (``channels`` order) of the channels whose value left their
+    joint limits in this frame and were blanked (NaN in ``angles``); empty for most frames.
+    """
 
     t: float
     angles: Float
     valid: bool
     reason: str | None = None
+    implausible: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
 class AngleSeries:
-    """A whole recording's output: ``angles [T, K]`` degrees, ``valid [T]``, ``reasons [T]``."""
+    """A whole recording's output: ``angles [T, K]`` degrees, ``valid [T]``, ``reasons [T]``;
+    ``implausible [T, K]``: the samples blanked for leaving their joint limits (NaN in
+    ``angles``), as ``AngleFrame.implausible`` frame by frame."""
 
     t: Float
     angles: Float
@@ -76,6 +88,13 @@ class AngleSeries:
     reasons: list[str | None]
     channels: tuple[Channel, ...]
     filter: FilterInfo
+    implausible: Bool
+
+    @property
+    def implausible_counts(self) -> dict[str, int]:
+        """Per channel name, how many samples were blanked (every channel, 0 included)."""
+        counts = self.implausible.sum(axis=0).tolist()
+        return {c.name: int(n) for c, n in zip(self.channels, counts, strict=True)}
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,6 +119,54 @@ class _Plan:
     yaw_offset: float
     yaw_range: tuple[float, float]
     n_segments: int
+    plausible: Plausible  # the output rule: channels outside their joint limits are blanked
+
+
+@dataclass(frozen=True, slots=True)
+class Plausible:
+    """The plausibility rule for one channel layout: ``lo [K] <= value <= hi [K]`` (degrees),
+    the joint limits' ranges (``core.limits``); a channel the limits do not list gets
+    ``(-inf, inf)`` and is never blanked."""
+
+    lo: Float
+    hi: Float
+    checked: bool  # some channel has a range
+
+    @classmethod
+    def of(cls, names: Sequence[str], limits: JointLimits | None = None) -> Plausible:
+        limits = limits or load_joint_limits()
+        ranges = [limits.ranges.get(n, (-math.inf, math.inf)) for n in names]
+        lo = np.array([r[0] for r in ranges], dtype=np.float64)
+        hi = np.array([r[1] for r in ranges], dtype=np.float64)
+        return cls(lo, hi, bool(np.isfinite(lo).any() or np.isfinite(hi).any()))
+
+    def outside(self, x: Float) -> Bool:
+        """Where ``x [..., K]`` is finite and outside its channel's range."""
+        if not self.checked:
+            return np.zeros(x.shape, dtype=bool)
+        out: Bool = (x < self.lo) | (x > self.hi)  # False for NaN
+        return out
+
+    def blank(self, x: Float) -> tuple[Float, Bool]:
+        """``x`` with the samples outside their range set to NaN (a copy where any is), and
+        where they were."""
+        bad = self.outside(x)
+        if bad.any():
+            x = np.where(bad, np.nan, x)
+        return x, bad
+
+
+def blank_implausible(angles: ArrayLike, names: Sequence[str], limits: JointLimits | None = None
+                      ) -> tuple[Float, Bool]:
+    """The plausibility rule on any angle series ``angles [..., K]`` (degrees, columns named
+    ``names``): ``(angles with the values outside their joint limits set to NaN, where)``.
+    The extractor applies it to its output; the summary and the exports apply it again to
+    what they read (a session stored before the rule, an imported file)."""
+    x = np.asarray(angles, dtype=np.float64)
+    if x.shape[-1:] != (len(names),):
+        raise ValueError(f"blank_implausible: expected angles [..., {len(names)}] (one column per "
+                         f"name), got {list(x.shape)}")
+    return Plausible.of(names, limits).blank(x)
 
 
 def _compile(table: Table, segments: Sequence[str], rest: Float, up: Float,
@@ -176,6 +243,7 @@ def _compile(table: Table, segments: Sequence[str], rest: Float, up: Float,
         yaw_offset=0.0 if yaw is None else yaw[2],
         yaw_range=HALF_TURN if yaw is None else limits.ranges.get(names[yaw[0]], HALF_TURN),
         n_segments=len(segments),
+        plausible=Plausible.of(names, limits),
     )
 
 
@@ -254,9 +322,14 @@ class AngleExtractor:
         check_inputs: validate every rotation (finite, det > 0, orthonormal). Switch off only
             when the producer is known to emit valid rotations; shapes and times are always
             checked.
-        limits: the joint limits that keep the unwrapping on a plausible branch; default the
-            shipped ``calibrations/joint_limits.json``. A channel it does not list gets
-            ``[-180, 180]``.
+        limits: the joint limits that keep the unwrapping on a plausible branch and blank the
+            output values outside them; default the shipped ``calibrations/joint_limits.json``.
+            A channel it does not list gets ``[-180, 180]`` for the unwrapping and is never
+            blanked.
+        blank: blank implausible values (NaN) as well as flag them (the default). False keeps
+            the values and only flags them (``AngleFrame.implausible``): for a store that
+            applies the rule again when it reads (the live recorder's raw series, so that a
+            session's summary can count them).
 
     ``channels`` describes the outputs; ``update`` returns an ``AngleFrame`` per call.
     """
@@ -272,8 +345,10 @@ class AngleExtractor:
         pelvis: PelvisSpec | None = None,
         check_inputs: bool = True,
         limits: JointLimits | None = None,
+        blank: bool = True,
     ) -> None:
         self.table = table
+        self.blank = blank
         self.segments = tuple(segments)
         rest_arr, up_vec = _rest_and_up(table, self.segments, rest, up)
         self._plan = _compile(table, self.segments, rest_arr, up_vec, limits)
@@ -317,7 +392,17 @@ class AngleExtractor:
         theta = _combine(plan, twist, proj)
         if plan.yaw_channel is not None:
             theta[plan.yaw_channel] = self._yaw(inputs)
-        return AngleFrame(inputs.t, self._filter.update(inputs.t, theta), True, None)
+        rule = plan.plausible
+        if self.blank:
+            theta, before = rule.blank(theta)
+            y, after = rule.blank(self._filter.update(inputs.t, theta))
+        else:
+            before = rule.outside(theta)
+            y = self._filter.update(inputs.t, theta)
+            after = rule.outside(y)
+        bad = before | after
+        return AngleFrame(inputs.t, y, True, None,
+                          tuple(np.flatnonzero(bad).tolist()) if bad.any() else ())
 
     def _yaw(self, inputs: _Inputs) -> float:
         plan = self._plan
@@ -405,6 +490,7 @@ def extract_batch(
     pelvis: PelvisSpec | None = None,
     check_inputs: bool = True,
     limits: JointLimits | None = None,
+    blank: bool = True,
 ) -> AngleSeries:
     """``AngleExtractor.update`` over a whole recording: ``R [T, J, 3, 3]``, ``t [T]``,
     optional ``root [T, 3]``; same arguments, same results, vectorised over time.
@@ -413,7 +499,7 @@ def extract_batch(
     per frame with the same reasons as the streaming path.
     """
     ex = AngleExtractor(table, segments=segments, rest=rest, up=up, filter=filter,
-                        pelvis=pelvis, check_inputs=check_inputs, limits=limits)
+                        pelvis=pelvis, check_inputs=check_inputs, limits=limits, blank=blank)
     plan, spec = ex._plan, ex.filter_spec
     R_arr = np.asarray(R, dtype=np.float64)
     t_arr = np.asarray(t, dtype=np.float64)
@@ -459,12 +545,15 @@ def extract_batch(
             theta = theta_valid
         else:
             theta[vi] = theta_valid
+    rule = plan.plausible
+    theta, before = rule.blank(theta) if blank else (theta, rule.outside(theta))
     if time_ok.all():
         y, info = filter_series(spec, t_arr, theta)
     else:
         y = np.full_like(theta, np.nan)
         y[time_ok], info = filter_series(spec, t_arr[time_ok], theta[time_ok])
-    return AngleSeries(t_arr, y, valid, reasons, ex.channels, info)
+    y, after = rule.blank(y) if blank else (y, rule.outside(y))
+    return AngleSeries(t_arr, y, valid, reasons, ex.channels, info, before | after)
 
 
 def _increasing(t: Float) -> tuple[Bool, Float]:

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from core.extractor import AngleExtractor, extract_batch, joint_components
 from core.filters import FilterSpec
+from core.limits import load_joint_limits
 from core.rotations import matrix_from_axis_angle, matrix_from_rotvec
 from core.synthetic import pose_from_angles, squat_angles, walking_path
 from core.tables import load_table
@@ -34,7 +35,9 @@ def hip_pose(flex: float, add: float, rot: float, side: str = "r") -> np.ndarray
 
 def test_known_hip_motion_is_recovered_exactly() -> None:
     table = handmade.table()
-    ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF)
+    # poses up to 89 degrees on every axis, beyond the joint limits: kept (blank=False) to test
+    # the decomposition's arithmetic, not the plausibility rule (tests/core/test_plausibility.py)
+    ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF, blank=False)
     chans = ex.channels
     t = np.arange(600) / 60
     smooth = 89 * np.sin(np.outer(t, [1.3, 0.7, 2.1]) + np.array([0.0, 1.0, 2.0]))  # continuous
@@ -86,7 +89,7 @@ def test_soma_round_trip_through_the_tables_inverse() -> None:
 
 def test_mirror_symmetry_with_per_side_signs() -> None:
     table = handmade.table()
-    ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF)
+    ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF, blank=False)  # any rotation
     chans = ex.channels
     mirror = np.array([1.0, -1.0, -1.0])
     for i, rv in enumerate(rng.uniform(-1.2, 1.2, size=(200, 3))):  # 1 s apart: no unwrapping
@@ -120,14 +123,15 @@ def wrap(x: np.ndarray) -> np.ndarray:
 def test_components_are_unwrapped_through_half_turns(segment: str, channel: str, offset: float,
                                                       top: float) -> None:
     table = handmade.table(offsets={channel[:-2]: offset})  # theta = c + offset stays in its limits
-    ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF)
+    # (within the unwrapping's limits; its start lies below the plausible range: kept, not blanked)
+    ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF, blank=False)
     k = index(ex.channels, channel)
     angles = np.linspace(0, top, int(top) + 1)
     R = np.array([one_segment(segment, a) for a in angles])
     t = np.arange(len(angles)) / 100
     out = [ex.update(r, ti).angles[k] for r, ti in zip(R, t, strict=True)]
     np.testing.assert_allclose(out, angles + offset, atol=1e-9)
-    series = extract_batch(table, R, t, segments=handmade.SEGMENTS, filter=OFF)
+    series = extract_batch(table, R, t, segments=handmade.SEGMENTS, filter=OFF, blank=False)
     np.testing.assert_allclose(series.angles[:, k], angles + offset, atol=1e-9)
 
 
@@ -138,17 +142,25 @@ def test_components_are_unwrapped_through_half_turns(segment: str, channel: str,
 def test_a_channel_leaving_its_limits_goes_back_to_the_principal_branch(segment: str, channel: str,
                                                                         top: float) -> None:
     table = handmade.table()
-    ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF)
+    ex = AngleExtractor(table, segments=handmade.SEGMENTS, filter=OFF, blank=False)  # the branch only
     k = index(ex.channels, channel)
     angles = np.linspace(0, top, int(top) + 1)
     R = np.array([one_segment(segment, a) for a in angles])
     t = np.arange(len(angles)) / 100
     out = np.array([ex.update(r, ti).angles[k] for r, ti in zip(R, t, strict=True)])
-    series = extract_batch(table, R, t, segments=handmade.SEGMENTS, filter=OFF)
+    series = extract_batch(table, R, t, segments=handmade.SEGMENTS, filter=OFF, blank=False)
     np.testing.assert_allclose(series.angles[:, k], out, atol=1e-9, rtol=0)
     np.testing.assert_allclose(wrap(out - angles), 0.0, atol=1e-9)  # the same rotation
     assert np.all(np.abs(out) <= 180.0 + 1e-9)
     np.testing.assert_allclose(out[angles > 181], angles[angles > 181] - 360.0, atol=1e-9)
+    # by default, what is left outside the limits is blanked and flagged, the rest unchanged
+    lo, hi = load_joint_limits().range(channel)
+    outside = (out < lo) | (out > hi)
+    assert outside.any()
+    blanked = extract_batch(table, R, t, segments=handmade.SEGMENTS, filter=OFF)
+    np.testing.assert_array_equal(np.isnan(blanked.angles[:, k]), outside)
+    np.testing.assert_array_equal(blanked.implausible[:, k], outside)
+    np.testing.assert_allclose(blanked.angles[~outside, k], out[~outside], atol=1e-9)
 
 
 def sinusoid_poses(n: int, max_amplitude_deg: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
