@@ -5,7 +5,10 @@ Call ``summarise(t, angles, channels, valid=..., ...)`` once on a whole stored s
 pure (no clock, no files) and deterministic. Steps:
 
 1. Frames with a non-finite time or one not after every earlier frame are set aside (counted
-   as ``out_of_order_frames``); frames with ``valid=False`` count as missing (NaN).
+   as ``out_of_order_frames``); frames with ``valid=False`` count as missing (NaN). Values
+   outside their channel's joint limits are blanked (NaN) and counted, as the extractor does
+   (``core.extractor.blank_implausible``, ``docs/conventions.md`` "Plausibility"): a session
+   stored before the rule, or a raw series stored with the values kept, gets the same rule.
 2. ``zero_phase_filter``: Butterworth low-pass (order 2, ``cutoff_hz`` 6 Hz by default, clamped
    to 0.4 of the rate) run forward and backward (``scipy.signal.sosfiltfilt``), so there is no
    lag, unlike the causal live filter. The two passes square the gain: the response is that of
@@ -15,7 +18,9 @@ pure (no clock, no files) and deterministic. Steps:
    a uniform grid at the measured rate (linear interpolation, which also evens out timing
    jitter), filtered, and read back at its own frames; a run too short for the filter's
    padding (``sosfiltfilt``'s default ``padlen``, 9 samples at order 2) is kept unfiltered and
-   counted. Missing samples stay NaN in the output.
+   counted. Missing samples stay NaN in the output; a filtered value outside its joint limits
+   (the filter's overshoot next to a limit) is blanked and counted too, so every figure below
+   (statistics, ROM, repetitions, gait) uses only plausible samples.
 3. Statistics of each filtered channel: min, max, mean, SD (ddof 1), ROM = max - min, p5, p95
    (linear interpolation), the number of finite samples; roles and clinical flags are carried
    over so informational channels stay marked as such.
@@ -28,7 +33,8 @@ pure (no clock, no files) and deterministic. Steps:
    default signal (knee flexion, else hip flexion) of the filtered series.
 5. Data quality: frames, valid frames and fraction, dropped frames (as reported by capture),
    time gaps (intervals over 1.5 median intervals) and the frames they miss, the measured rate,
-   latency p50 / p99 when latencies are given.
+   latency p50 / p99 when latencies are given, and per channel the samples blanked as
+   implausible (``implausible_samples``, every channel, 0 included; ``implausible_total``).
 
 Undefined numbers are NaN in the dataclasses and None in ``to_dict()``.
 """
@@ -55,6 +61,8 @@ from core.analysis.repetitions import (
     flexion_channels,
     flexion_signal,
 )
+from core.extractor import blank_implausible
+from core.limits import JointLimits
 from core.tables import Channel
 
 __all__ = [
@@ -207,6 +215,8 @@ class DataQuality:
     latency_p50_ms: float
     latency_p99_ms: float
     latency_samples: int
+    implausible_samples: Mapping[str, int] = dataclasses.field(default_factory=dict)
+    implausible_total: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -313,7 +323,7 @@ def _stats(d: _Described, v: Float) -> ChannelStats:
 
 
 def _quality(t: Float, frames: int, valid_frames: int, dropped: int, out_of_order: int,
-             latency_ms: ArrayLike | None) -> DataQuality:
+             latency_ms: ArrayLike | None, implausible: Mapping[str, int]) -> DataQuality:
     dt = np.diff(t)
     period = float(np.median(dt)) if len(dt) else math.nan
     gaps = dt[dt > GAP_FACTOR * period] if len(dt) else dt
@@ -333,6 +343,8 @@ def _quality(t: Float, frames: int, valid_frames: int, dropped: int, out_of_orde
         latency_p50_ms=p50,
         latency_p99_ms=p99,
         latency_samples=len(lat),
+        implausible_samples=dict(implausible),
+        implausible_total=sum(implausible.values()),
     )
 
 
@@ -369,6 +381,7 @@ def summarise(
     up: ArrayLike = (0.0, 1.0, 0.0),
     repetitions: RepetitionSpec | None = None,
     gait: GaitSpec | None = None,
+    limits: JointLimits | None = None,
 ) -> Summary:
     """Summary of a session's raw series: ``t [T]`` (s), ``angles [T, K]`` (degrees, NaN =
     undefined) in the order of ``channels`` (``core.tables.Channel``, names, or mappings with
@@ -378,8 +391,9 @@ def summarise(
     positions in metres, only when the estimator's root is metric (None otherwise), ``up`` its
     vertical axis (either sign); ``latency_ms [N]``: per-frame latencies; ``dropped_frames``:
     frames capture dropped before extraction. ``repetitions`` overrides the counter settings
-    (its direction included); ``gait`` the gait settings. Raises ``ValueError`` only for arrays
-    of the wrong shape.
+    (its direction included); ``gait`` the gait settings; ``limits`` the joint limits of the
+    plausibility rule (default the shipped ones). Raises ``ValueError`` only for arrays of the
+    wrong shape.
     """
     t_all = np.asarray(t, dtype=np.float64)
     x_all = np.asarray(angles, dtype=np.float64)
@@ -397,9 +411,13 @@ def summarise(
     prev_max = np.maximum.accumulate(np.concatenate(([-np.inf], t_all[:-1]))) if T else t_all
     keep = np.isfinite(t_all) & (t_all > prev_max)
     t_k = t_all[keep]
-    x_k = np.where(valid_all[keep, None], x_all[keep], np.nan)
-    zp = zero_phase_filter(t_k, x_k, cutoff_hz=cutoff_hz, max_gap_s=max_gap_s)
     names = [d.name for d in described]
+    x_k, before = blank_implausible(np.where(valid_all[keep, None], x_all[keep], np.nan), names, limits)
+    zp = zero_phase_filter(t_k, x_k, cutoff_hz=cutoff_hz, max_gap_s=max_gap_s)
+    y, after = blank_implausible(zp.y, names, limits)
+    zp = dataclasses.replace(zp, y=y)
+    counts = (before | after).sum(axis=0).tolist()
+    implausible = {n: int(c) for n, c in zip(names, counts, strict=True)}
     plan, direction = activity_plan(activity)
     rep_spec = repetitions or RepetitionSpec(direction=direction)
     gait_spec = gait or GaitSpec()
@@ -421,7 +439,7 @@ def summarise(
         activity=activity,
         analysed=plan,
         quality=_quality(t_k, T, int((valid_all & keep).sum()), dropped_frames, int(T - keep.sum()),
-                         latency_ms),
+                         latency_ms, implausible),
         filter=FilterReport("butterworth", True, zp.order, 2 * zp.order, cutoff_hz, zp.effective_cutoff_hz,
                             zp.clamped, zp.rate_hz, max_gap_s, zp.filtered_runs, zp.unfiltered_runs,
                             zp.unfiltered_samples),
