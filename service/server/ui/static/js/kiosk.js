@@ -557,6 +557,28 @@ function symmetryWords(si) {
   return `NOT symmetric: left and right differ by ${si.toFixed(0)} % (symmetry index)`;
 }
 
+/** The server's verdict on whether left and right may be compared (core.analysis.gait's
+ *  symmetry check: both sides with at least min_cycles usable cycles, stride times that agree). */
+function symmetryCheck(g) {
+  if (g.symmetry) return g.symmetry;
+  return { assessed: false, side: null, message: "not enough data", min_cycles: 0 };
+}
+
+/** A side's ROM in degrees, or words when that side has too little data to be shown. */
+function sideRom(g, side, key) {
+  const check = symmetryCheck(g);
+  const s = side === "r" ? g.right : g.left;
+  const ok = s && (check.assessed || (check.side !== side && check.side !== null && s.cycles >= check.min_cycles));
+  return ok ? `${fixed(s[key], 0)}°` : "not enough data";
+}
+
+/** One count of cycles per side: the usable cycles (knee and hip seen throughout), which the
+ *  plots' means and the ROM are over. */
+function cycleCount(g, side) {
+  const s = side === "r" ? g.right : g.left;
+  return s ? s.cycles : 0;
+}
+
 function renderSummary() {
   const s = kiosk.summary;
   const session = kiosk.session || {};
@@ -614,15 +636,23 @@ function renderFigures(s) {
 
   const sym = $("symmetry");
   sym.textContent = "";
-  const r = g.right || {}, l = g.left || {};
-  li(sym, `Knee: right ${fixed(r.knee_rom_deg, 0)}°, left ${fixed(l.knee_rom_deg, 0)}° — ` +
-     symmetryWords(g.knee_rom_symmetry_pct), "sym-knee");
-  li(sym, `Hip: right ${fixed(r.hip_rom_deg, 0)}°, left ${fixed(l.hip_rom_deg, 0)}° — ` +
-     symmetryWords(g.hip_rom_symmetry_pct), "sym-hip");
-  const phase = num(g.left_right_phase);
-  if (phase !== null) {
-    li(sym, `Step timing: left steps at ${(100 * phase).toFixed(0)} % of the right stride (50 % = even)`,
-       "sym-phase");
+  const check = symmetryCheck(g);
+  if (check.assessed) {
+    li(sym, `Knee: right ${sideRom(g, "r", "knee_rom_deg")}, left ${sideRom(g, "l", "knee_rom_deg")} — ` +
+       symmetryWords(g.knee_rom_symmetry_pct), "sym-knee");
+    li(sym, `Hip: right ${sideRom(g, "r", "hip_rom_deg")}, left ${sideRom(g, "l", "hip_rom_deg")} — ` +
+       symmetryWords(g.hip_rom_symmetry_pct), "sym-hip");
+    const phase = num(g.left_right_phase);
+    if (phase !== null) {
+      li(sym, `Step timing: left steps at ${(100 * phase).toFixed(0)} % of the right stride (50 % = even)`,
+         "sym-phase");
+    }
+  } else {
+    // no verdict and no percentage: the data cannot support a left/right comparison
+    li(sym, `No left/right comparison: ${check.message}.`, "sym-verdict");
+    sym.lastChild.classList.add("alert");
+    li(sym, `Knee: right ${sideRom(g, "r", "knee_rom_deg")}, left ${sideRom(g, "l", "knee_rom_deg")}`, "sym-knee");
+    li(sym, `Hip: right ${sideRom(g, "r", "hip_rom_deg")}, left ${sideRom(g, "l", "hip_rom_deg")}`, "sym-hip");
   }
 
   const q = s.quality || {};
@@ -634,7 +664,8 @@ function renderFigures(s) {
   const gaps = q.time_gaps || 0, dropped = q.dropped_frames || 0;
   li(list, `${fixed(q.duration_s, 1)} s at ${fixed(q.rate_hz, 0)} frames/s; ` + (gaps || dropped
     ? `${gaps} gaps (${q.missing_frames} frames missing), ${dropped} dropped` : "no gaps, none dropped"), "quality-rate");
-  li(list, `Gait cycles analysed: right ${r.cycles ?? 0}, left ${l.cycles ?? 0}`, "quality-cycles");
+  li(list, `Gait cycles analysed: right ${cycleCount(g, "r")}, left ${cycleCount(g, "l")} ` +
+     `(knee and hip seen throughout; ${check.min_cycles || 5} per side needed to compare sides)`, "quality-cycles");
   const prov = (kiosk.session && kiosk.session.provenance) || {};
   if (prov.table) {
     const est = prov.estimator && prov.estimator.name ? `, estimator ${prov.estimator.name}` : "";
@@ -682,7 +713,7 @@ function wavePlot(el, note, g, joint, theme, size) {
       { label: `${SIDE_WORDS[side]} -1 SD`, stroke: "transparent", points: { show: false } },
     );
     bands.push({ series: [base + 1, base + 2], fill: p[`${side}Fill`] });
-    if (w) cycles.push(`${SIDE_WORDS[side].toLowerCase()} ${w.cycles} cycles`);
+    if (w) cycles.push(`${SIDE_WORDS[side].toLowerCase()} ${cycleCount(g, side)} cycles`);
     else missing.push(SIDE_WORDS[side].toLowerCase());
   }
   note.textContent = (cycles.length ? `mean of ${cycles.join(", ")}. ` : "") +
