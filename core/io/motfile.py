@@ -11,9 +11,11 @@
     time<TAB>pelvis_tilt<TAB>...
     0.000000<TAB>-6.094000<TAB>...
 
-Undefined values are written ``NaN``: OpenSim 4's ``TimeSeriesTable`` reads them as NaN; the
-older ``Storage`` reader used by some GUI tools stops at the first row holding one. CSV has a
-``time,<names>`` header and leaves undefined cells empty.
+Undefined values (NaN: a frame without a usable pose, or a value blanked because it left its
+joint limits, ``docs/conventions.md`` "Plausibility") are written ``NaN``: OpenSim 4's
+``TimeSeriesTable`` reads them as NaN; the older ``Storage`` reader used by some GUI tools stops
+at the first row holding one. CSV has a ``time,<names>`` header and leaves undefined cells
+empty. The writers never blank anything themselves: they write what they are given.
 """
 
 from __future__ import annotations

@@ -31,7 +31,13 @@ __all__ = ["FrameListener", "LiveFrame", "LiveStream", "StreamExtractor"]
 
 @dataclass(frozen=True, slots=True)
 class LiveFrame:
-    """What listeners get per frame: the estimator's frame, raw and filtered angles, its seq."""
+    """What listeners get per frame: the estimator's frame, raw and filtered angles, its seq.
+
+    ``filtered`` is what the clients get: values outside their joint limits blanked (NaN) and
+    listed in ``implausible``. ``raw`` (unfiltered) keeps such values and only lists them, so
+    that a recorder stores them and the session's summary and exports can count what they
+    blank (they apply the same rule when they read, ``core.extractor.blank_implausible``).
+    """
 
     seq: int
     rotation: RotationFrame
@@ -63,7 +69,8 @@ class StreamExtractor:
         table = load_table(self.table_override or info.table)
         kw = {"segments": info.segments, "rest": info.rest, "up": info.up}
         self.filtered = AngleExtractor(table, filter=self.filter, **kw)  # type: ignore[arg-type]
-        self.raw = AngleExtractor(table, filter=FilterSpec(kind="none"), **kw)  # type: ignore[arg-type]
+        self.raw = AngleExtractor(table, filter=FilterSpec(kind="none"), blank=False,  # see LiveFrame
+                                  **kw)  # type: ignore[arg-type]
         self.table, self.info = table, info
 
     def update(self, frame: RotationFrame) -> tuple[AngleFrame, AngleFrame]:

@@ -7,13 +7,15 @@ encoded message, once, for every client of that encoding.
 Messages (version ``PROTOCOL_VERSION``):
 
 - ``hello`` (always JSON text): protocol version, stream id, channel list in frame order (name,
-  label, unit, role, clinical), table id/version/status and whether it is clinical, filter,
+  label, unit, role, clinical, plausible range), table id/version/status and whether it is clinical, filter,
   estimator, nominal rate. Sent first, and again whenever the stream's layout changes.
 - ``frame``: ``seq`` (int, +1 per frame of this stream), ``t`` (capture time, float64 seconds
   on the stream's own clock), ``sent_ms`` (server wall-clock send time, integer milliseconds
   since the Unix epoch), ``age_ms`` (capture-to-send delay measured by the server, float, when
   the stream's clock is the server's monotonic clock, else null), ``valid``, ``reason``,
-  ``reps`` (running repetition count of the stream), ``angles``. Binary msgpack by default:
+  ``reps`` (running repetition count of the stream), ``angles``, ``implausible`` (the hello
+  indices of the channels whose value left their joint limits in this frame: NaN in ``angles``,
+  to be shown as "out of range", never as a number; usually empty). Binary msgpack by default:
   ``angles`` is a ``bin`` of little-endian float32 in hello order, NaN where undefined. JSON
   on request: ``angles`` is a list with null for NaN. Times are never float32.
 - Preview (opt-in, ``--preview``; docs/protocol.md "Preview"): the service's own stream adds
@@ -36,6 +38,7 @@ import numpy as np
 
 from core.extractor import AngleFrame
 from core.filters import FilterInfo
+from core.limits import load_joint_limits
 from core.tables import Channel, Table
 from service.frames import Float, StreamInfo
 
@@ -46,8 +49,10 @@ Format = Literal["msgpack", "json"]
 
 
 def _channel(ch: Channel, table_clinical: bool) -> dict[str, Any]:
+    limits = load_joint_limits().get(ch.name)
     return {"name": ch.name, "label": ch.label, "unit": "deg", "role": ch.role,
-            "clinical": bool(table_clinical and ch.clinical), "positive": ch.positive}
+            "clinical": bool(table_clinical and ch.clinical), "positive": ch.positive,
+            "plausible": None if limits is None else [limits[0], limits[1]]}
 
 
 def hello_message(*, stream_id: str, info: StreamInfo, table: Table, channels: Sequence[Channel],
@@ -103,9 +108,11 @@ def encode_frame(frame: AngleFrame, *, seq: int, sent_ms: int, age_ms: float | N
     or None when the frame has none; without it the message has no ``kp`` key at all.
     """
     angles = np.asarray(frame.angles, dtype="<f4")
+    implausible = list(frame.implausible)
     doc: dict[str, Any] = {
         "type": "frame", "seq": seq, "t": float(frame.t), "sent_ms": sent_ms, "age_ms": age_ms,
         "valid": bool(frame.valid), "reason": frame.reason, "reps": reps, "angles": angles.tobytes(),
+        "implausible": implausible,
     }
     kp = None
     if with_keypoints and keypoints is not None:
@@ -119,7 +126,7 @@ def encode_frame(frame: AngleFrame, *, seq: int, sent_ms: int, age_ms: float | N
         values = [None if math.isnan(v) else round(v, 4) for v in np.asarray(frame.angles).tolist()]
         doc = {"type": "frame", "seq": seq, "t": float(frame.t), "sent_ms": sent_ms,
                "age_ms": age_ms, "valid": bool(frame.valid), "reason": frame.reason,
-               "reps": reps, "angles": values}
+               "reps": reps, "angles": values, "implausible": implausible}
         if with_keypoints:
             doc["kp"] = None if kp is None else [None if math.isnan(v) else round(v, 3) for v in kp.tolist()]
         text = json.dumps(doc, allow_nan=False)

@@ -37,7 +37,7 @@ from tests.service.serving import running, wait_for
 from tests.service.stick_figures import stick_figure
 
 _count = itertools.count()
-FRAME_KEYS = {"type", "seq", "t", "sent_ms", "age_ms", "valid", "reason", "reps", "angles"}
+FRAME_KEYS = {"type", "seq", "t", "sent_ms", "age_ms", "valid", "reason", "reps", "angles", "implausible"}
 DEMO_SIZE = (640, 360)  # service/assets/demo_walk.mp4
 
 

@@ -10,6 +10,7 @@ session the caller may not act on answers 404, as a missing one); what recording
 from __future__ import annotations
 
 import contextlib
+import json
 import tempfile
 from pathlib import Path
 from typing import Annotated, Any
@@ -18,6 +19,7 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import PlainTextResponse, Response
 
+from core.extractor import blank_implausible
 from core.io.motfile import write_csv, write_mot
 from core.tables import load_table, shipped_tables
 from service.server.access import Access, requires
@@ -226,32 +228,52 @@ def summary(session_id: str, rt: RuntimeDep, access: Annotated[Access, requires(
 
 
 def _export(store: Store, session_id: str, access: Access, fmt: str, series: str
-            ) -> tuple[Session, np.ndarray, Any]:
+            ) -> tuple[Session, np.ndarray, Any, dict[str, str]]:
+    """The series to export, invalid frames and implausible values blanked (NaN), and the
+    response headers that count the latter.
+
+    The plausibility rule (``core.extractor.blank_implausible``, docs/conventions.md) is applied
+    to what is read: to the raw series (the live recorder keeps its values, so that they can be
+    counted) and to the exported one, so a sample outside its joint limits in either is blanked
+    in both exports, and a session stored before the rule is blanked as well.
+    ``X-Implausible-Samples``: a JSON object, channel -> samples blanked (channels with none
+    left out); ``X-Implausible-Total``: their sum."""
     session = _readable(store, session_id, access)
     data = store.read_series(session_id)
     store.audit(actor=access.actor, action=f"export_{fmt}", session_id=session_id,
                 subject=session.subject, detail={"series": series, "frames": data.n})
-    angles = (data.raw if series == "raw" else data.filtered).astype(np.float64)
+    names = list(session.channels)
+    raw = data.raw.astype(np.float64)
+    raw[~data.valid] = np.nan
+    angles = raw if series == "raw" else data.filtered.astype(np.float64)
     angles[~data.valid] = np.nan
-    return session, angles, data
+    angles, outside = blank_implausible(angles, names)
+    bad = outside | blank_implausible(raw, names)[1]
+    angles[bad] = np.nan
+    counts = {n: int(c) for n, c in zip(names, bad.sum(axis=0).tolist(), strict=True) if c}
+    headers = {"X-Implausible-Samples": json.dumps(counts, separators=(",", ":")),
+               "X-Implausible-Total": str(sum(counts.values()))}
+    return session, angles, data, headers
 
 
 @router.get("/api/sessions/{session_id}/angles.csv", tags=["sessions"], response_class=PlainTextResponse)
 def angles_csv(session_id: str, rt: RuntimeDep, access: Annotated[Access, requires(None)],
                series: Annotated[str, Query(pattern="^(raw|filtered)$")] = "filtered") -> Response:
-    """``time,<channels>`` in degrees; ``series`` raw or (live-)filtered."""
-    session, angles, data = _export(rt.store, session_id, access, "csv", series)
+    """``time,<channels>`` in degrees; ``series`` raw or (live-)filtered. Empty cells: no pose,
+    or a value outside its joint limits (counted in ``X-Implausible-Samples``)."""
+    session, angles, data, counts = _export(rt.store, session_id, access, "csv", series)
     return Response(_text(write_csv, data.t, angles, session.channels), media_type="text/csv",
-                    headers={"Content-Disposition": f'attachment; filename="{session_id}.csv"'})
+                    headers={"Content-Disposition": f'attachment; filename="{session_id}.csv"', **counts})
 
 
 @router.get("/api/sessions/{session_id}/angles.mot", tags=["sessions"], response_class=PlainTextResponse)
 def angles_mot(session_id: str, rt: RuntimeDep, access: Annotated[Access, requires(None)],
                series: Annotated[str, Query(pattern="^(raw|filtered)$")] = "filtered") -> Response:
-    """An OpenSim motion file (degrees)."""
-    session, angles, data = _export(rt.store, session_id, access, "mot", series)
+    """An OpenSim motion file (degrees). ``NaN``: no pose, or a value outside its joint limits
+    (counted in ``X-Implausible-Samples``)."""
+    session, angles, data, counts = _export(rt.store, session_id, access, "mot", series)
     return Response(_text(write_mot, data.t, angles, session.channels), media_type="text/plain",
-                    headers={"Content-Disposition": f'attachment; filename="{session_id}.mot"'})
+                    headers={"Content-Disposition": f'attachment; filename="{session_id}.mot"', **counts})
 
 
 @router.delete("/api/sessions/{session_id}", tags=["sessions"], status_code=204)
