@@ -3,8 +3,9 @@
 Ranges are ``[min, max]`` in degrees, in the OpenSim coordinate conventions the channels are
 named after (``knee_angle_r`` positive = flexion, ...), keyed by the full channel name, sides
 included. Every range lies within ``[-180, 180]``: a joint angle is never more than a half-turn.
-The extractor uses them to keep its unwrapping on a plausible branch (``core.extractor``);
-they are not clinical normal ranges. Loading validates every field and names the wrong one
+The extractor uses them to keep its unwrapping on a plausible branch and to blank output
+values outside them (``core.extractor``, docs/conventions.md "Plausibility"); they are not
+clinical normal ranges. Loading validates every field and names the wrong one
 (``SchemaError``); the file format is in ``calibrations/README.md``.
 """
 
