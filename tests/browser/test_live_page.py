@@ -73,6 +73,8 @@ def test_in_browser_mediapipe_sends_landmarks_only_and_gets_angles_back(camera_b
                                "&& window.live.diag.path.includes('/ws/live')", timeout=15000)
         assert page.evaluate("document.querySelector('#video').srcObject === null")
     assert ingest and ingest[0].frames_in >= 20, "landmark frames did not reach the server"
+    info = ingest[0].extractor.info  # the page sends its image size: the body-model fit
+    assert (info.estimator, info.table) == ("browser-mediapipe-fit", "mediapipe_fit"), info
     assert [u for u in log.urls if "/ws/ingest" in u] and not [u for u in log.urls if "/ws/camera" in u]
     frames = _decoded(log.sent)
     assert len(frames) >= 20
@@ -224,7 +226,8 @@ def test_a_patient_link_records_their_own_session_from_their_webcam(browser: Any
     assert all("invite=" in u and "ticket=" not in u for u in log.urls if "/ws/" in u)
     assert done["subject"] == "P-home" and done["consent"]["by"] == "physio A"
     assert done["state"] == "stopped" and done["n_frames"] >= 20
-    assert done["provenance"]["table"]["id"] == "mediapipe_landmarks"  # the patient's stream
+    # the patient's stream: the page sends its image size, so the body-model fit's table
+    assert done["provenance"]["table"]["id"] == "mediapipe_fit"
     assert summary.status_code == 200
 
 
