@@ -93,7 +93,8 @@ def test_an_impossible_knee_is_blanked_and_counted_live_in_the_summary_and_the_e
     col = 1 + stopped["channels"].index("knee_angle_r")
     for (fmt, series), response in exports.items():
         assert response.status_code == 200
-        assert json.loads(response.headers["X-Implausible-Samples"]) == {"knee_angle_r": counted}, (fmt, series)
+        header = json.loads(response.headers["X-Implausible-Samples"])
+        assert header == {"knee_angle_r": counted}, (fmt, series)
         assert response.headers["X-Implausible-Total"] == str(counted)
         if fmt == "csv":
             cells = [row.split(",")[col] for row in response.text.splitlines()[1:]]
