@@ -132,8 +132,10 @@ def _import(store: Store, access: Access, path: Path, *, subject: str, exercise:
         raise HTTPException(422, "the recording names no table: pass ?table=")
     tab = shipped_table(table_id)
     try:
+        # the raw series is stored with implausible values kept, as the live recorder stores it,
+        # so the summary and the exports can count them (docs/conventions.md, Plausibility)
         raw = extract_batch(tab, rec.R, rec.t, segments=rec.segments, root=rec.root, rest=rec.rest,
-                            up=rec.up, filter=FilterSpec(kind="none"))
+                            up=rec.up, filter=FilterSpec(kind="none"), blank=False)
         filt = extract_batch(tab, rec.R, rec.t, segments=rec.segments, root=rec.root, rest=rec.rest,
                              up=rec.up)
     except ValueError as exc:
