@@ -36,6 +36,7 @@ from service.store import SqliteStore
 from tests.service.ingest_clients import R32, REC, SQUAT, closed_with, landmark_frame, rot_frame, soma_hello
 from tests.service.serving import instance, running, wait_for
 from tests.service.stick_figures import stick_figure
+from tests.service.test_ingest import image_of
 
 LANDMARK_HELLO = {"type": "hello", "protocol": 1, "kind": "landmarks", "image_size": [640, 480]}
 FUZZ = settings(max_examples=80, derandomize=True, deadline=None, database=None,
@@ -49,6 +50,7 @@ PINGS_USE_RANDOM = pytest.mark.filterwarnings(
 #: the good frame after the fuzzed ones: later than any time the server accepts (|t| <= 1e12 s)
 GOOD_T = 1e12
 FIGURE = stick_figure(30.0).ravel().tolist()  # MediaPipe world landmarks [33 * 3], metres
+IMAGE = image_of(np.reshape(FIGURE, (33, 3)))  # its image landmarks (the fit needs both)
 
 
 class ServerLog(logging.Handler):
@@ -237,7 +239,7 @@ def frames(draw: st.DrawFn, kind: str) -> bytes:
         }
     else:
         world = FIGURE
-        doc = {"t": 1.0, "world": _f32(world), "visibility": _f32([0.9] * 33)}
+        doc = {"t": 1.0, "world": _f32(world), "visibility": _f32([0.9] * 33), "image": IMAGE}
         fields = {
             "t": times,
             "world": st.none() | st.lists(f32s, min_size=99, max_size=99).map(_f32)
@@ -353,7 +355,7 @@ def test_fuzzed_frames_are_answered_and_later_good_frames_processed(
     addr = served[0]
     hello = soma_hello() if kind == "rotations" else LANDMARK_HELLO
     good = (rot_frame(0, t=GOOD_T) if kind == "rotations"
-            else landmark_frame(GOOD_T, np.reshape(FIGURE, (33, 3))))
+            else landmark_frame(GOOD_T, np.reshape(FIGURE, (33, 3)), image=IMAGE))
     with Bystander(addr) as bystander:
 
         @FUZZ

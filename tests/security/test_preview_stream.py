@@ -24,6 +24,7 @@ from service.store import Role, SqliteStore
 from tests.service.ingest_clients import landmark_frame, soma_hello
 from tests.service.serving import CONSENT, bearer
 from tests.service.stick_figures import stick_figure
+from tests.service.test_ingest import image_of
 
 LANDMARKS = {"type": "hello", "protocol": 1, "kind": "landmarks", "image_size": [640, 480]}
 
@@ -43,7 +44,7 @@ def angle_frames(ws: ClientConnection, n: int) -> list[dict[str, Any]]:
     """Send ``n`` landmark frames and read the angle frames that come back on the same socket."""
     figure, got = stick_figure(30.0, knee_flex_r=50.0), []
     for k in range(n):
-        ws.send(landmark_frame((k + 1) / 30, figure))
+        ws.send(landmark_frame((k + 1) / 30, figure, image=image_of(figure)))
         while True:
             message = ws.recv(timeout=10)
             if isinstance(message, bytes):
@@ -128,5 +129,6 @@ def test_only_its_clinician_lists_and_watches_a_preview(
                 assert refused.value.response.status_code == 403, who
         with connect(f"ws://{addr}/ws/streams/{sid}", additional_headers=bearer(clinician)) as own:
             assert json.loads(own.recv(timeout=10))["type"] == "hello"
-            ws.send(landmark_frame(5.0, stick_figure(30.0) + np.zeros((33, 3))))
+            figure = stick_figure(30.0) + np.zeros((33, 3))
+            ws.send(landmark_frame(5.0, figure, image=image_of(figure)))
             assert isinstance(own.recv(timeout=10), bytes)
