@@ -237,27 +237,37 @@ _LIMITS: dict[str, tuple[Float, Float]] = {}
 def solve(kin: Kinematics, obs: Observation, start: Pose, *, settings: FitSettings,
           prior: Prior | None, iterations: int, limits: JointLimits | None = None
           ) -> tuple[Pose, Posed, float]:
-    """Levenberg-Marquardt from ``start``: the fitted pose, its evaluation and final cost."""
+    """Levenberg-Marquardt from ``start``: the fitted pose, its evaluation and final cost.
+
+    Floating-point trouble (wild landmarks, a singular system) never raises: it shows as a
+    non-finite cost or pose, which the caller treats as a failed fit."""
     jl = limits or load_joint_limits()
     bounds = _LIMITS.get(jl.source_path or jl.id)
     if bounds is None:
         bounds = _LIMITS[jl.source_path or jl.id] = _limits(jl)
-    terms = _Terms(obs, settings, bounds, prior)
+    with np.errstate(all="ignore"):
+        return _iterate(kin, _Terms(obs, settings, bounds, prior), start, settings.damping, iterations)
+
+
+def _iterate(kin: Kinematics, terms: _Terms, start: Pose, damping: float, iterations: int
+             ) -> tuple[Pose, Posed, float]:
     pose = start
     posed = kin.pose(pose.R_root, pose.t_root, pose.q)
     cost, g, H = terms.evaluate(posed, pose)
-    lam = settings.damping
+    lam = damping
     for i in range(iterations):
         damped = H + lam * (np.diag(np.diag(H)) + np.eye(N_DOF))
-        step = np.asarray(np.linalg.solve(damped, -g), dtype=np.float64)
+        try:
+            step = np.asarray(np.linalg.solve(damped, -g), dtype=np.float64)
+        except np.linalg.LinAlgError:
+            break
         if not np.isfinite(step).all():
             break
         trial = Pose(R_root=rotvec_to_matrix(step[:3]) @ pose.R_root, t_root=pose.t_root + step[3:6],
                      q=pose.q + step[6:])
         last = i == iterations - 1  # the last trial's Jacobian would not be used
-        with np.errstate(all="ignore"):  # a wild trial step is simply rejected below
-            trial_posed = kin.pose(trial.R_root, trial.t_root, trial.q)
-            cost2, g2, H2 = terms.evaluate(trial_posed, trial, jacobian=not last)
+        trial_posed = kin.pose(trial.R_root, trial.t_root, trial.q)
+        cost2, g2, H2 = terms.evaluate(trial_posed, trial, jacobian=not last)
         if np.isfinite(cost2) and cost2 < cost:
             pose, posed, cost, g, H = trial, trial_posed, cost2, g2, H2
             lam = max(lam / 3.0, 1e-6)

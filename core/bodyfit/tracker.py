@@ -150,7 +150,7 @@ class BodyFitter:
                                   prior=None if pri is None else Prior(pri, dt),
                                   iterations=iterations, limits=self._limits)
         per = cost / max(1, int(np.count_nonzero(obs.visibility >= self.settings.min_visibility)))
-        if not (np.isfinite(posed.R).all() and per < self._max_cost):
+        if not (np.isfinite(posed.R).all() and np.isfinite(posed.origin).all() and per < self._max_cost):
             self.reset()
             return self._missing(t, f"the fit did not converge (cost {per:.1f} per landmark)")
         self._prev, self._prev_t = (self._last, self._last_t) if self._last is not None else (None, None)
