@@ -12,12 +12,13 @@ grant to end, and only the next re-check (here made an hour away) would have end
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import json
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Coroutine, Iterator
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any, cast
+from typing import Any, TypeVar, cast
 
 import httpx
 import pytest
@@ -43,6 +44,14 @@ WITHIN_S = 1.0
 # so the slack does not weaken them; test_key_routes.py asserts the second itself, revoking an
 # established socket through the REST routes.
 SLACK_S = 2.0
+T = TypeVar("T")
+
+
+def run_async(coro: Coroutine[Any, Any, T]) -> T:
+    """``asyncio.run`` on a thread of its own: an earlier test (a browser driver, an ASGI
+    client) may have left an event loop running on the main thread, where asyncio.run refuses."""
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        return pool.submit(asyncio.run, coro).result()
 
 
 class _Socket:
@@ -93,7 +102,7 @@ def test_a_grant_ending_as_a_send_completes_still_closes_the_socket() -> None:
             await asyncio.wait({viewer}, timeout=5.0)
         return took, ws
 
-    took, ws = asyncio.run(scenario())
+    took, ws = run_async(scenario())
     assert took < WITHIN_S + SLACK_S, f"the viewer ran on for {took:.1f} s after its grant ended"
     assert [json.loads(t)["type"] for t in ws.texts] == ["hello", "end"]
     assert json.loads(ws.texts[-1])["reason"] == "the invite was revoked"
@@ -208,8 +217,8 @@ def test_recheck_finds_a_revocation_that_came_before_the_registration(store: Sql
     async def registered(actor: str) -> Grant:
         return grants.open(actor, lambda code, reason: None, session_id=session.id, kind="ingest")
 
-    by_invite = asyncio.run(registered(f"invite:{invite.id}"))
-    by_key = asyncio.run(registered(f"key:{key.id}"))
+    by_invite = run_async(registered(f"invite:{invite.id}"))
+    by_key = run_async(registered(f"key:{key.id}"))
     assert grants.recheck(by_invite, store, {}) is None and grants.recheck(by_key, store, {}) is None
     store.revoke_invite(invite.id)
     store.revoke_api_key(key.id)
