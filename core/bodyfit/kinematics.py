@@ -8,14 +8,16 @@ in ``core.bodyfit.skeleton``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from core.bodyfit.skeleton import DOFS, MARKERS, N_DOF, PARENT, SEGMENTS, BodyShape
+from core.rotations import rotvec_from_matrix
 
-__all__ = ["Kinematics", "Posed", "elementary", "rotvec_to_matrix"]
+__all__ = ["Kinematics", "Posed", "elementary", "matrix_to_rotvec", "rotvec_to_matrix"]
 
 Float = NDArray[np.float64]
 _EYE = np.eye(3)
@@ -39,6 +41,21 @@ def rotvec_to_matrix(v: Float) -> Float:
     k = v / theta
     K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     out: Float = _EYE + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
+    return out
+
+
+def matrix_to_rotvec(R: Float) -> Float:
+    """Rotation matrix -> rotation vector (rad): a scalar fast path for the solver's hot loop;
+    near a half-turn, where the antisymmetric part loses the axis, ``core.rotations`` decides."""
+    c = max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))
+    angle = math.acos(c)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-9:
+        return 0.5 * w
+    s = math.sin(angle)
+    if s < 1e-6:
+        return np.asarray(rotvec_from_matrix(R), dtype=np.float64)
+    out: Float = w * (angle / (2.0 * s))
     return out
 
 

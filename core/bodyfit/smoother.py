@@ -12,9 +12,9 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike
 
-from core.bodyfit.kinematics import rotvec_to_matrix
+from core.bodyfit.kinematics import matrix_to_rotvec, rotvec_to_matrix
 from core.bodyfit.skeleton import BodyShape, estimate_shape
-from core.bodyfit.solver import FitSettings, Observation, Pose, _rotvec
+from core.bodyfit.solver import FitSettings, Observation, Pose
 from core.bodyfit.tracker import BodyFitter, FitFrame
 from core.limits import JointLimits
 
@@ -60,7 +60,7 @@ def _causal(t: np.ndarray, observations: Sequence[Observation | None], settings:
 def _mean_pose(a: Pose | None, b: Pose | None) -> Pose | None:
     if a is None or b is None:
         return a or b
-    half = rotvec_to_matrix(0.5 * _rotvec(b.R_root @ a.R_root.T))
+    half = rotvec_to_matrix(0.5 * matrix_to_rotvec(b.R_root @ a.R_root.T))
     return Pose(R_root=half @ a.R_root, t_root=0.5 * (a.t_root + b.t_root), q=0.5 * (a.q + b.q))
 
 

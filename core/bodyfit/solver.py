@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from core.bodyfit.kinematics import Kinematics, Posed, rotvec_to_matrix
+from core.bodyfit.kinematics import Kinematics, Posed, matrix_to_rotvec, rotvec_to_matrix
 from core.bodyfit.skeleton import DOFS, MARKERS, N_DOF
 from core.limits import JointLimits, load_joint_limits
 
@@ -208,27 +208,12 @@ class _Terms:
         d[1, _LUMBAR_X] = 1.0 / self.sig_lumbar
         if self.prior is not None:
             prior = self.prior.pose
-            r[2, :3] = _rotvec(pose.R_root @ prior.R_root.T)
+            r[2, :3] = matrix_to_rotvec(pose.R_root @ prior.R_root.T)
             r[2, 3:6] = pose.t_root - prior.t_root
             r[2, 6:] = q - prior.q
             r[2] *= self.inv_step
             d[2] = self.inv_step
         return r, d
-
-
-def _rotvec(R: Float) -> Float:
-    """Rotation matrix -> rotation vector (rad)."""
-    c = max(-1.0, min(1.0, (np.trace(R) - 1.0) / 2.0))
-    angle = math.acos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if angle < 1e-9:
-        return 0.5 * w
-    s = math.sin(angle)
-    if s < 1e-6:  # near a half-turn: the axis from the symmetric part
-        axis = np.sqrt(np.maximum((np.diag(R) + 1.0) / 2.0, 0.0))
-        return axis * angle
-    out: Float = w * (angle / (2.0 * s))
-    return out
 
 
 _LIMITS: dict[str, tuple[Float, Float]] = {}

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from core.bodyfit import BodyFitter, BodyShape, fit_sequence, observation
-from core.bodyfit.kinematics import Kinematics, elementary, rotvec_to_matrix
+from core.bodyfit.kinematics import Kinematics, elementary, matrix_to_rotvec, rotvec_to_matrix
 from core.bodyfit.skeleton import CAM_FROM_REST, DOFS, MARKERS, N_DOF, PARENT, SEGMENTS
 from core.bodyfit.solver import Camera
 from core.extractor import extract_batch
@@ -228,3 +228,10 @@ def test_a_missing_limb_landmark_does_not_stop_the_fit_and_a_missing_torso_is_na
     image[[11, 12]], world[[11, 12]] = np.nan, np.nan  # both shoulders
     lost = BodyFitter(shape=TRUE_SHAPE).fit(0.0, observation(image, world, vis, (W, H)))
     assert not lost.valid and "torso" in lost.reason
+
+
+@pytest.mark.parametrize("angle", [0.0, 0.3, math.pi - 1e-8])
+def test_rotation_vectors_round_trip_near_a_half_turn_too(angle: float) -> None:
+    axis = np.array([1.0, -1.0, 0.5]) / 1.5  # mixed signs: the half-turn case must keep them
+    R = rotvec_to_matrix(axis * angle)
+    np.testing.assert_allclose(rotvec_to_matrix(matrix_to_rotvec(R)), R, atol=1e-7)
