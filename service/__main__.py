@@ -37,7 +37,7 @@ from service.assets import DEMO_CLIP
 from service.capture.estimators import DEFAULT_ESTIMATOR, EstimatorError, create_estimator
 from service.logs import install_redaction, redact_text
 from service.server.settings import ENV_PREFIX, Settings, SettingsError, add_arguments, settings_from
-from service.source_spec import is_live
+from service.source_spec import NO_SOURCE, is_live
 
 COMMANDS = ("serve", "keys", "run", "process")
 
@@ -107,6 +107,9 @@ def _process(args: argparse.Namespace) -> None:
 
 def _console_source(spec: str) -> str:
     """``run --source``: any worker source but ``push``, which only ``/ws/camera`` connections feed."""
+    if spec.strip() == NO_SOURCE:
+        raise argparse.ArgumentTypeError("'none' (no source) is for `serve` as an API-only replica; "
+                                         "`run` needs a source to show")
     if spec.strip() == "push":
         raise argparse.ArgumentTypeError("'push' frames come only from a browser on /ws/camera (each "
                                          "connection gets its own worker in `serve`); nothing feeds it here")
@@ -154,7 +157,8 @@ def _serve(args: argparse.Namespace) -> None:
     live = is_live(source)  # a file, the demo or a replay loops; a camera or a stream does not
     config = WorkerConfig(source=source, estimator=settings.estimator, table=settings.table,
                           loop=not live)
-    started = f"jointangles: {config.describe()}; http://{settings.host}:{settings.port}/"
+    what = "no source (an API-only replica)" if source == NO_SOURCE else config.describe()
+    started = f"jointangles: {what}; http://{settings.host}:{settings.port}/"
     print(redact_text(started), flush=True)  # a source URL's password never reaches the console
     if settings.preview:
         print("preview on: clinician/admin pages may watch the camera (GET /api/preview.mjpg)", flush=True)

@@ -4,9 +4,10 @@ capture worker (``open_source``), the server (which clock a stream runs on) and 
 
 Kinds: ``demo`` (the bundled clip), ``replay`` (``replay:REC.npz``, recorded rotations),
 ``push`` (JPEGs handed in by the service), ``camera`` (an index or ``/dev/video*``,
-``/dev/v4l/...``), ``stream`` (a URL with a scheme of ``STREAM_SCHEMES``) and ``file`` (a path
-or ``file://PATH``). Cameras, streams and pushed frames are *live*: their frame times are
-``time.monotonic()`` capture times; demo, replay and files run on media time.
+``/dev/v4l/...``), ``stream`` (a URL with a scheme of ``STREAM_SCHEMES``), ``file`` (a path
+or ``file://PATH``) and ``none`` (``NO_SOURCE``: an API-only replica, no camera and no worker).
+Cameras, streams and pushed frames are *live*: their frame times are ``time.monotonic()`` capture
+times; demo, replay and files run on media time.
 """
 
 from __future__ import annotations
@@ -16,11 +17,13 @@ from typing import Literal
 
 from service.urls import redact_url
 
-__all__ = ["LIVE_KINDS", "STREAM_SCHEMES", "SourceKind", "file_path", "is_live", "source_kind"]
+__all__ = ["LIVE_KINDS", "NO_SOURCE", "STREAM_SCHEMES", "SourceKind", "file_path", "is_live", "source_kind"]
 
-SourceKind = Literal["demo", "replay", "push", "camera", "stream", "file"]
+SourceKind = Literal["demo", "replay", "push", "camera", "stream", "file", "none"]
 #: URL schemes of a network stream (read by OpenCV's FFmpeg backend).
 STREAM_SCHEMES = ("rtsp", "rtsps", "http", "https", "udp", "tcp")
+#: The spec of no source at all: the service runs as an API replica without a capture worker.
+NO_SOURCE = "none"
 LIVE_KINDS: frozenset[SourceKind] = frozenset({"camera", "stream", "push"})
 _CAMERA_PATH = re.compile(r"^/dev/(video\d+|v4l/.+)$")
 
@@ -32,6 +35,8 @@ def source_kind(spec: str | int) -> SourceKind:
     if not text:
         raise ValueError("source: empty spec; expected demo, push, replay:REC.npz, a camera index or "
                          "/dev/video*, a file or a URL")
+    if text == NO_SOURCE:
+        return "none"
     if text in ("demo", "push"):
         return "demo" if text == "demo" else "push"
     if text.startswith("replay:"):

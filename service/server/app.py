@@ -4,8 +4,9 @@
 API keys are the store's unless ``keys`` is given. The routes live in their own modules and reach
 the ``Runtime`` through ``Depends(get_runtime)`` (service/server/runtime.py). The lifespan marks
 sessions a dead server left recording as interrupted, starts the supervised capture worker for
-``source`` and the stream's pump task; on shutdown it ends recordings, then stops the pump, the
-worker and the ring. docs/protocol.md describes the wire protocol.
+``source`` and the stream's pump task (neither with ``--source none``: an API-only replica); on
+shutdown it ends recordings, then stops the pump, the worker and the ring. docs/protocol.md
+describes the wire protocol.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from fastapi.responses import JSONResponse
 
 from service.capture.supervisor import WorkerConfig, WorkerSupervisor
 from service.server import admin, guards, health, metrics, pages, preview, streams, subjects, tickets
+from service.server import report as report_info
 from service.server.access import KeyVerifier, TicketBook
 from service.server.broadcast import Broadcaster
 from service.server.ingest import camera, ingest
@@ -38,7 +40,7 @@ from service.server.sessions.recording import (
     stop_all_recordings,
 )
 from service.server.settings import Settings
-from service.source_spec import is_live
+from service.source_spec import NO_SOURCE, is_live
 from service.store import NotFoundError, SessionStateError, Store, StoreUnavailableError, recover_interrupted
 
 __all__ = ["LIVE_STREAM", "create_app"]
@@ -67,7 +69,7 @@ def create_app(*, settings: Settings, store: Store, source: WorkerConfig,
     app.state.metrics = metrics.metrics_registry(runtime)
     _error_handlers(app)
     for module in (health, metrics, streams, tickets, preview, session_routes, subjects, session_imports,
-                   admin, pages, ingest, camera):
+                   admin, pages, ingest, camera, report_info):
         app.include_router(module.router)
     pages.serve_files(app)  # /docs is pages' (Swagger UI from /vendor/, with a CSP); no ReDoc
     guards.install(app, settings)  # Host allow-list; without keys, no cross-site state changes
@@ -88,6 +90,23 @@ async def _start(rt: Runtime) -> None:
     waiting = arm_waiting_sessions(rt, rt.store, now=time.time())  # each ends at its deadline
     if waiting:
         log.info("sessions waiting for their patient to reconnect: %s", ", ".join(waiting))
+    if not api_only(rt):
+        await _start_own_stream(rt)
+    rt.tasks.append(asyncio.create_task(rt.grants.watch(rt), name="grants"))  # sockets follow grants
+    # Everything loaded so far (FastAPI, numpy, scipy, tables: ~120k objects) lives as long as the
+    # process. Freezing it keeps full garbage collections short: unfrozen, they paused the loop
+    # for up to 108 ms with 200 clients and every client lost the frames of that pause.
+    gc.collect()
+    gc.freeze()
+
+
+def api_only(rt: Runtime) -> bool:
+    """Whether this replica has no source of its own (``--source none``): no worker, no ``live``."""
+    return NO_SOURCE in (rt.source.source, rt.settings.source)
+
+
+async def _start_own_stream(rt: Runtime) -> None:
+    """The supervised capture worker and the ``live`` stream's pump."""
     sup = await asyncio.to_thread(WorkerSupervisor, rt.source, instance=rt.settings.instance)
     rt.supervisor = sup
     await asyncio.to_thread(sup.start)
@@ -96,12 +115,6 @@ async def _start(rt: Runtime) -> None:
                         extractor=StreamExtractor(filter=rt.settings.filter_spec(), table=rt.settings.table))
     rt.streams[LIVE_STREAM] = stream
     rt.tasks.append(asyncio.create_task(stream.pump(), name="pump live"))
-    rt.tasks.append(asyncio.create_task(rt.grants.watch(rt), name="grants"))  # sockets follow grants
-    # Everything loaded so far (FastAPI, numpy, scipy, tables: ~120k objects) lives as long as the
-    # process. Freezing it keeps full garbage collections short: unfrozen, they paused the loop
-    # for up to 108 ms with 200 clients and every client lost the frames of that pause.
-    gc.collect()
-    gc.freeze()
 
 
 async def _stop(rt: Runtime) -> None:

@@ -8,6 +8,7 @@ from fastapi import APIRouter
 
 from service.logs import redact_text
 from service.server.runtime import RuntimeDep
+from service.source_spec import NO_SOURCE
 
 __all__ = ["router"]
 
@@ -21,7 +22,8 @@ def health(rt: RuntimeDep) -> dict[str, Any]:
     h = None if sup is None else sup.health()
     report = None if h is None else h.report
     source = None if report is None or report.source is None else report.source
-    ok = h is not None and h.state.value in ("running", "ended")
+    api_only = sup is None and NO_SOURCE in (rt.source.source, rt.settings.source)  # no worker to ask
+    ok = api_only or (h is not None and h.state.value in ("running", "ended"))
     return {
         "status": "ok" if ok else "degraded",
         "worker": None if h is None else {"state": h.state.value, "restarts": h.restarts,
