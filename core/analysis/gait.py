@@ -11,8 +11,16 @@ clock. Definitions (foot contacts are not observed, so everything rests on the k
   *step* of that leg.
 - *stride time*: the interval between consecutive swing peaks of one side, kept when at most
   ``max_stride_s`` and 1.5 times the side's median interval (a longer one is a pause, a gap or
-  a missed swing). The stride time is the mean of the kept ones, over both sides for the
-  walk; *cadence* (steps/min) is ``120 / stride time``.
+  a missed swing). The stride time is the mean of the kept ones, over the *reliable* sides for
+  the walk; *cadence* (steps/min) is ``120 / stride time``.
+- *reliable sides* (``cadence_sides``, ``GaitSummary.cadence_sides`` and ``cadence_message``): the
+  sides whose strides give the walk's stride time, cadence and stride length. A side is left out
+  by the symmetry check's own tests (below): when it has fewer than ``min_symmetry_cycles``
+  usable cycles while the other side has enough (a side the camera lost), or, both sides having
+  enough cycles (or neither), when its stride time is more than ``max_stride_ratio`` times the
+  other's (missed swings lengthen the slower side's strides: a detection failure). A side with
+  no kept stride gives nothing. ``cadence_message`` says in words which side was left out and
+  why ("" when both sides count).
 - *gait cycle*: from one *contact* of a side to its next, where the contact (a proxy for initial
   contact) is the knee's extension minimum at the end of swing: the lowest knee flexion within
   ``contact_window`` of a stride after the swing peak. Cycles whose stride is not kept are
@@ -72,6 +80,7 @@ __all__ = [
     "SymmetryCheck",
     "Waveform",
     "analyse_gait",
+    "cadence_sides",
     "looks_like_walking",
     "side_of",
     "symmetry_check",
@@ -166,7 +175,8 @@ class SymmetryCheck:
 class GaitSummary:
     """A walk: steps of both legs, cadence (steps/min), stride time (s), walking speed (m/s),
     stride length (m), knee and hip ROM symmetry indices (%; NaN unless ``symmetry.assessed``),
-    and per side detail."""
+    and per side detail. Stride time, cadence and stride length are over ``cadence_sides``
+    ("r" / "l", the reliable sides; ``cadence_message`` says why a side was left out)."""
 
     steps: int
     cadence_steps_per_min: float
@@ -179,6 +189,8 @@ class GaitSummary:
     right: GaitSide | None
     left: GaitSide | None
     symmetry: SymmetryCheck
+    cadence_sides: tuple[str, ...]
+    cadence_message: str
 
 
 def side_of(name: str) -> str | None:
@@ -304,6 +316,40 @@ def symmetry_check(right: GaitSide | None, left: GaitSide | None,
                          cycles_left=counts["l"], min_cycles=need, max_stride_ratio=spec.max_stride_ratio)
 
 
+def cadence_sides(right: GaitSide | None, left: GaitSide | None,
+                  spec: GaitSpec | None = None) -> tuple[tuple[str, ...], str]:
+    """The reliable sides ("r", "l") whose strides give the walk's stride time and cadence, and
+    words saying which side was left out and why ("" when both count); the module docstring
+    gives the rule (the symmetry check's cycle count and stride-ratio tests)."""
+    spec = spec or GaitSpec()
+    need = spec.min_symmetry_cycles
+    sides = {s: g for s, g in (("r", right), ("l", left))
+             if g is not None and math.isfinite(g.stride_time_s) and g.stride_time_s > 0}
+    if len(sides) < 2:
+        if len(sides) == 1:
+            (only,) = sides
+            other = "l" if only == "r" else "r"
+            return (only,), (f"from the {SIDE_WORDS[only]} side only: no stride was found on the "
+                             f"{SIDE_WORDS[other]}")
+        return (), ""
+    r, lt = sides["r"], sides["l"]
+    enough = [s for s, g in sides.items() if g.cycles >= need]
+    if len(enough) == 1:
+        (kept,) = enough
+        lost = "l" if kept == "r" else "r"
+        n = sides[lost].cycles
+        return (kept,), (f"from the {SIDE_WORDS[kept]} side only: the {SIDE_WORDS[lost]} has {n} usable "
+                         f"cycle{'' if n == 1 else 's'}, {need} needed")
+    slow, fast = ("r", "l") if r.stride_time_s > lt.stride_time_s else ("l", "r")
+    ratio = sides[slow].stride_time_s / sides[fast].stride_time_s
+    if ratio > spec.max_stride_ratio:
+        return (fast,), (f"from the {SIDE_WORDS[fast]} side only: the {SIDE_WORDS[slow]} stride "
+                         f"({sides[slow].stride_time_s:.2f} s) is {ratio:.1f} times the "
+                         f"{SIDE_WORDS[fast]} ({sides[fast].stride_time_s:.2f} s), a detection failure "
+                         f"(swings missed on the {SIDE_WORDS[slow]})")
+    return ("r", "l"), ""
+
+
 def _phase(right: GaitSide, left: GaitSide, max_stride_s: float) -> float:
     """Circular mean position (0..1) of the left swing peaks within the right strides."""
     tr = np.array(right.swing_peaks_s)
@@ -365,13 +411,14 @@ def analyse_gait(
                          f"{list(t_arr.shape)}, {list(x.shape)} and {len(names)}")
     side_list = [side_of(n) for n in names] if sides is None else list(sides)
     per_side: dict[str, GaitSide] = {}
-    strides: list[float] = []
+    kept_strides: dict[str, list[float]] = {}
     for s in SIDES:
         found = _side(t_arr, x, names, side_list, s, spec)
         if found is not None:
-            per_side[s], kept = found
-            strides += kept
+            per_side[s], kept_strides[s] = found
     right, left = per_side.get("r"), per_side.get("l")
+    reliable, cadence_words = cadence_sides(right, left, spec)
+    strides = [d for s in reliable for d in kept_strides[s]]
     stride = float(np.mean(strides)) if strides else math.nan
     check = symmetry_check(right, left, spec)
     speed = math.nan
@@ -394,6 +441,8 @@ def analyse_gait(
         right=right,
         left=left,
         symmetry=check,
+        cadence_sides=reliable,
+        cadence_message=cadence_words,
     )
 
 

@@ -132,3 +132,47 @@ def test_the_thresholds_are_settings() -> None:
         GaitSpec(max_stride_ratio=1.0)
     with pytest.raises(ValueError, match="min_symmetry_cycles"):
         GaitSpec(min_symmetry_cycles=1)
+
+
+def test_cadence_comes_from_the_reliable_sides_and_says_so() -> None:
+    t, angles = walk()
+    both = analyse(t, angles)
+    assert both.cadence_sides == ("r", "l") and both.cadence_message == ""
+    assert both.cadence_steps_per_min == pytest.approx(CADENCE, rel=0.02)
+
+    # every other left swing missed: pooled with the left's doubled strides, the cadence would
+    # read about 90 steps/min; from the right alone it is the walk's 110
+    odd = left_cycle(t) % 2 == 1
+    phase = (t / STRIDE_S - 0.5) % 1.0
+    stance_only = 5.0 + 13.0 * np.exp(-0.5 * ((((phase - 0.14 + 0.5) % 1.0) - 0.5) / 0.05) ** 2)
+    missed = dict(angles, knee_angle_l=np.where(odd, stance_only, angles["knee_angle_l"]))
+    g = analyse(t, missed)
+    assert g.right is not None and g.left is not None
+    pooled = 120.0 * (g.right.strides + g.left.strides) / (
+        g.right.strides * g.right.stride_time_s + g.left.strides * g.left.stride_time_s)
+    assert pooled < 0.9 * CADENCE  # what the old rule gave: the failure this rule prevents
+    assert g.cadence_sides == ("r",)
+    assert g.cadence_steps_per_min == pytest.approx(CADENCE, rel=0.02)
+    assert g.stride_time_s == pytest.approx(g.right.stride_time_s, rel=1e-9)
+    assert g.cadence_message.startswith("from the right side only: the left stride (")
+    assert "a detection failure" in g.cadence_message
+
+    # the camera loses the left leg: too few usable left cycles, the right alone counts
+    lost = (t > 4.5 * STRIDE_S) & (np.sin(2 * np.pi * t / 0.4) > 0.9)
+    angles["knee_angle_l"][lost] = np.nan
+    few = analyse(t, angles)
+    assert few.cadence_sides == ("r",)
+    assert few.cadence_message == (f"from the right side only: the left has 4 usable cycles, "
+                                   f"{GaitSpec().min_symmetry_cycles} needed")
+    assert few.cadence_steps_per_min == pytest.approx(CADENCE, rel=0.02)
+
+
+def test_cadence_with_one_side_or_none() -> None:
+    t, angles = walk()
+    del angles["knee_angle_l"]
+    g = analyse(t, angles)
+    assert g.cadence_sides == ("r",) and "no stride was found on the left" in g.cadence_message
+    assert g.cadence_steps_per_min == pytest.approx(CADENCE, rel=0.02)
+    still = {name: np.full_like(t, 10.0) for name in CHANNELS}
+    s = analyse(t, still)
+    assert s.cadence_sides == () and math.isnan(s.cadence_steps_per_min)
