@@ -67,29 +67,21 @@ from service.store.base import (
     check_time,
     check_transition,
 )
-from service.store.codec import (
-    dumps,
-    dumps_object,
-    from_bytes,
-    loads_list,
-    loads_object,
-    stream_from_json,
-    stream_to_json,
-    to_bytes,
-)
+from service.store.codec import dumps, dumps_object, loads_object, stream_to_json
 from service.store.keys import DEFAULT_KDF, Kdf, new_secret
 from service.store.migrate import Migration, load_migrations, migrate
+from service.store.rows import BATCH_COLS as _BATCH_COLS
+from service.store.rows import SESSION_COLS as _SESSION_COLS
+from service.store.rows import batch_from_row as _batch
+from service.store.rows import batch_values
+from service.store.rows import session_from_row as _session
 from service.store.subject_key import load_or_create_key, subject_ref
 
 __all__ = ["DB_FILENAME", "SqliteStore", "StoreState"]
 
 DB_FILENAME = "jointangles.sqlite3"
 _TRANSIENT = ("SQLITE_BUSY", "SQLITE_LOCKED", "SQLITE_IOERR", "SQLITE_FULL", "SQLITE_CANTOPEN")
-_SESSION_COLS = ("id, subject, exercise, notes, consent, provenance, state, created_at, started_at, "
-                 "ended_at, end_reason, stream, channels, n_frames, t_first, t_last, resume_until, "
-                 "lease_until")
-_BATCH_COLS = ("n, n_channels, n_segments, n_keypoints, t, valid, reasons, raw, filtered, rotations, "
-               "root, keypoints")
+
 
 
 class StoreState(enum.Enum):
@@ -355,11 +347,6 @@ class SqliteStore:
         """
         if not isinstance(batch, FrameSeries) or batch.n == 0:
             raise ValueError("batch: expected a FrameSeries of at least one frame")
-        reasons = dumps("reasons", list(batch.reasons)) if any(batch.reasons) else None
-        blobs = (to_bytes(batch.t, "<f8"), to_bytes(batch.valid, "u1"), reasons,
-                 to_bytes(batch.raw, "<f4"), to_bytes(batch.filtered, "<f4"), to_bytes(batch.R, "<f4"),
-                 None if batch.root is None else to_bytes(batch.root, "<f4"),
-                 None if batch.keypoints is None else to_bytes(batch.keypoints, "<f4"))
         t0, t1 = float(batch.t[0]), float(batch.t[-1])
         with self._tx("IMMEDIATE") as conn:
             s = conn.execute("SELECT state, n_channels, n_segments, n_keypoints, n_batches, t_last "
@@ -382,8 +369,7 @@ class SqliteStore:
             seq = int(s["n_batches"])
             conn.execute(f"INSERT INTO frame_batches (session_id, seq, t0, t1, written_at, {_BATCH_COLS}) "
                          f"VALUES ({', '.join('?' * 17)})",
-                         (session_id, seq, t0, t1, self._clock(), batch.n, batch.n_channels,
-                          batch.n_segments, batch.n_keypoints, *blobs))
+                         (session_id, seq, t0, t1, self._clock(), *batch_values(batch)))
             conn.execute("UPDATE sessions SET n_batches = n_batches + 1, n_frames = n_frames + ?, "
                          "t_first = coalesce(t_first, ?), t_last = ?, lease_until = ? WHERE id = ?",
                          (batch.n, t0, t1, self._clock() + RECORDING_LEASE_S, session_id))
@@ -536,30 +522,6 @@ class SqliteStore:
 def _where(conditions: Mapping[str, Any]) -> tuple[str, tuple[Any, ...]]:
     used = {k: v for k, v in conditions.items() if v is not None}
     return (" WHERE " + " AND ".join(used) if used else ""), tuple(used.values())
-
-
-def _session(row: sqlite3.Row) -> Session:
-    return Session(
-        id=row["id"], subject=row["subject"], exercise=row["exercise"], notes=row["notes"],
-        consent=loads_object(row["consent"]), provenance=loads_object(row["provenance"]),
-        state=SessionState(row["state"]), created_at=row["created_at"], started_at=row["started_at"],
-        ended_at=row["ended_at"], end_reason=row["end_reason"],
-        stream=None if row["stream"] is None else stream_from_json(row["stream"]),
-        channels=() if row["channels"] is None else tuple(loads_list(row["channels"])),
-        n_frames=row["n_frames"], t_first=row["t_first"], t_last=row["t_last"],
-        resume_until=row["resume_until"], lease_until=row["lease_until"])
-
-
-def _batch(row: sqlite3.Row) -> FrameSeries:
-    n, k, j, p = row["n"], row["n_channels"], row["n_segments"], row["n_keypoints"]
-    reasons = ("",) * n if row["reasons"] is None else tuple(loads_list(row["reasons"]))
-    return FrameSeries(
-        t=from_bytes(row["t"], "<f8", (n,)), valid=from_bytes(row["valid"], "u1", (n,)).astype(bool),
-        reasons=reasons, raw=from_bytes(row["raw"], "<f4", (n, k)),
-        filtered=from_bytes(row["filtered"], "<f4", (n, k)),
-        R=from_bytes(row["rotations"], "<f4", (n, j, 3, 3)),
-        root=None if row["root"] is None else from_bytes(row["root"], "<f4", (n, 3)),
-        keypoints=None if row["keypoints"] is None else from_bytes(row["keypoints"], "<f4", (n, p, 3)))
 
 
 if TYPE_CHECKING:
