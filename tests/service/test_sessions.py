@@ -62,6 +62,48 @@ def test_a_session_is_recorded_summarised_and_exported(store: SqliteStore) -> No
     assert progress[0]["repetitions"] >= 3 and progress[0]["rom_deg"]["knee_angle_r"] > 60
 
 
+def test_exports_and_summary_run_from_the_sessions_first_frame(store: SqliteStore) -> None:
+    """The stream's clock has run for a while when a session starts; its CSV, .mot and summary
+    times are seconds from the session's own first frame (0), not that clock."""
+    app = create_app(settings=Settings(no_auth=True, instance=instance()), store=store, source=replay(4.0))
+    with running(app) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
+        wait_ready(http)
+        time.sleep(1.0)  # 4 s of the replay's clock before the session
+        sid = http.post("/api/sessions", json={"subject": "P7", "exercise": "squats",
+                                               "consent": CONSENT}).json()["id"]
+        assert http.post(f"/api/sessions/{sid}/start").status_code == 200
+        time.sleep(3.0)
+        stopped = http.post(f"/api/sessions/{sid}/stop").json()
+        csv = http.get(f"/api/sessions/{sid}/angles.csv").text
+        mot = http.get(f"/api/sessions/{sid}/angles.mot", params={"series": "raw"}).text
+        summary = http.get(f"/api/sessions/{sid}/summary").json()
+        t_stream = store.read_series(sid).t
+        assert t_stream[0] > 2.0, "the stream's clock should have run before the session"
+        # a summary stored before the origin moved (version /1, stream clock) is rebased on read
+        old = {**summary, "repetitions": {**summary["repetitions"], "events": [
+            {**e, **{k: e[k] + t_stream[0] for k in ("t_start", "t_peak", "t_end")}}
+            for e in summary["repetitions"]["events"]]}}
+        store.put_summary(sid, old, version="core.analysis.summary/1")
+        rebased = http.get(f"/api/sessions/{sid}/summary").json()
+    duration = float(t_stream[-1] - t_stream[0])
+    times = [float(line.split(",")[0]) for line in csv.splitlines()[1:]]
+    assert len(times) == stopped["n_frames"] and times[0] == 0.0
+    assert times[-1] == pytest.approx(duration, abs=1e-5)
+    path = Path(store.data_dir) / "raw.mot"
+    path.write_text(mot, encoding="utf-8")
+    table = read_mot(path)
+    assert table.time[0] == 0.0 and table.time[-1] == pytest.approx(duration, abs=1e-5)
+    events = summary["repetitions"]["events"]
+    assert len(events) >= 3
+    for e in events:
+        assert 0.0 <= e["t_start"] < e["t_peak"] < e["t_end"] <= duration + 1e-6
+    for a, b in zip(rebased["repetitions"]["events"], events, strict=True):
+        for k in ("t_start", "t_peak", "t_end"):
+            assert a[k] == pytest.approx(b[k], abs=1e-6)
+    summary_row = store.get_summary(sid)
+    assert summary_row is not None and summary_row.version == "core.analysis.summary/2"
+
+
 def test_roles_and_the_audit_log(store: SqliteStore) -> None:
     keys = {role: store.create_api_key(name=role.value, role=role)[1] for role in Role}
     app = create_app(settings=Settings(instance=instance()), store=store, source=replay(2.0))

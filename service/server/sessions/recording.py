@@ -51,7 +51,7 @@ __all__ = ["GRACE_S", "SUMMARY_VERSION", "ActiveRecording", "arm_waiting_session
            "stream_provenance", "summarise_session"]
 
 log = logging.getLogger("jointangles")
-SUMMARY_VERSION = "core.analysis.summary/1"
+SUMMARY_VERSION = "core.analysis.summary/2"  # /2: times from the session's first frame (0 s)
 GRACE_S = 60.0  # how long an invite's dropped connection may resume its session (SessionState.WAITING)
 # StreamInfo.estimator of the MediaPipe estimators (service/capture/estimators/mediapipe*.py)
 _MEDIAPIPE_NAME = re.compile(r"mediapipe-(?P<kind>pose|fit)-(?P<model>lite|full|heavy)")
@@ -145,7 +145,8 @@ def summarise_session(store: Store, session_id: str, *, latency_ms: list[float] 
             pass
     # root: metres, stored only for estimators that give a root (MediaPipe gives none, so its
     # sessions have no walking speed); ``up`` is the body model's vertical
-    summary = summarise(series.t, series.raw.astype(np.float64), channels, valid=series.valid,
+    # times from the session's first frame (as the CSV/.mot exports), not the stream's clock
+    summary = summarise(series.t - series.t[0], series.raw.astype(np.float64), channels, valid=series.valid,
                         root=None if series.root is None else series.root.astype(np.float64), up=up,
                         activity=session.exercise or None,
                         latency_ms=np.asarray(latency_ms) if latency_ms else None)

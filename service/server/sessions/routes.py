@@ -34,6 +34,7 @@ from service.server.sessions.models import (
     session_out,
 )
 from service.server.sessions.recording import (
+    SUMMARY_VERSION,
     attach,
     detach,
     end_waiting_session,
@@ -215,22 +216,45 @@ def read(session_id: str, rt: RuntimeDep, access: Annotated[Access, requires(Non
 @router.get("/api/sessions/{session_id}/summary", tags=["sessions"])
 def summary(session_id: str, rt: RuntimeDep, access: Annotated[Access, requires(None)]) -> dict[str, Any]:
     """The session's summary (recomputed when missing, e.g. after an interruption); who may
-    read it as for the session."""
+    read it as for the session. Its times (repetition start/peak/end, gait swing peaks and
+    contacts) are seconds from the session's first frame, as in the CSV/.mot exports."""
     store = rt.store
     session = _readable(store, session_id, access)
     store.audit(actor=access.actor, action="read_summary", session_id=session_id, subject=session.subject)
     stored = store.get_summary(session_id)
-    if stored is not None:
+    if stored is not None and stored.version == SUMMARY_VERSION:
         return dict(stored.data)
+    if stored is not None:  # an older summary on the stream's clock: rebased once, kept
+        data = summary_rebased(stored.data, float(store.read_series(session_id).t[0]))
+        store.put_summary(session_id, data, version=SUMMARY_VERSION)
+        return data
     if session.state is SessionState.RECORDING:
         raise HTTPException(409, "the session is still recording; stop it first")
     return summarise_session(store, session_id)
 
 
+def summary_rebased(data: Any, t0: float) -> dict[str, Any]:
+    """A summary computed on the stream's clock (before ``SUMMARY_VERSION`` /2) with its times
+    moved to seconds from the session's first frame at stream time ``t0``."""
+    out = json.loads(json.dumps(data))
+    reps = out.get("repetitions") or {}
+    for event in reps.get("events") or []:
+        for key in ("t_start", "t_peak", "t_end"):
+            if isinstance(event.get(key), int | float):
+                event[key] -= t0
+    gait = out.get("gait") or {}
+    for side in (gait.get("right"), gait.get("left")):
+        for key in ("swing_peaks_s", "contacts_s"):
+            if side and isinstance(side.get(key), list):
+                side[key] = [v - t0 if isinstance(v, int | float) else v for v in side[key]]
+    return dict(out)
+
+
 def _export(store: Store, session_id: str, access: Access, fmt: str, series: str
-            ) -> tuple[Session, np.ndarray, Any, dict[str, str]]:
-    """The series to export, invalid frames and implausible values blanked (NaN), and the
-    response headers that count the latter.
+            ) -> tuple[Session, np.ndarray, np.ndarray, dict[str, str]]:
+    """The times to export (seconds from the session's first frame, so the first row is 0, not
+    the stream's clock), the series, invalid frames and implausible values blanked (NaN), and
+    the response headers that count the latter.
 
     The plausibility rule (``core.extractor.blank_implausible``, docs/conventions.md) is applied
     to what is read: to the raw series (the live recorder keeps its values, so that they can be
@@ -253,26 +277,34 @@ def _export(store: Store, session_id: str, access: Access, fmt: str, series: str
     counts = {n: int(c) for n, c in zip(names, bad.sum(axis=0).tolist(), strict=True) if c}
     headers = {"X-Implausible-Samples": json.dumps(counts, separators=(",", ":")),
                "X-Implausible-Total": str(sum(counts.values()))}
-    return session, angles, data, headers
+    return session, session_time(data.t), angles, headers
+
+
+def session_time(t: np.ndarray) -> np.ndarray:
+    """Stream-clock seconds ``t [T]`` -> seconds from the session's first frame (``t[0]`` -> 0)."""
+    return t - t[0] if len(t) else t.copy()
 
 
 @router.get("/api/sessions/{session_id}/angles.csv", tags=["sessions"], response_class=PlainTextResponse)
 def angles_csv(session_id: str, rt: RuntimeDep, access: Annotated[Access, requires(None)],
                series: Annotated[str, Query(pattern="^(raw|filtered)$")] = "filtered") -> Response:
-    """``time,<channels>`` in degrees; ``series`` raw or (live-)filtered. Empty cells: no pose,
-    or a value outside its joint limits (counted in ``X-Implausible-Samples``)."""
-    session, angles, data, counts = _export(rt.store, session_id, access, "csv", series)
-    return Response(_text(write_csv, data.t, angles, session.channels), media_type="text/csv",
+    """``time,<channels>`` in degrees; ``series`` raw or (live-)filtered. ``time``: seconds from
+    the session's first recorded frame (the first row is 0; the summary's times use the same
+    origin). Empty cells: no pose, or a value outside its joint limits (counted in
+    ``X-Implausible-Samples``)."""
+    session, t, angles, counts = _export(rt.store, session_id, access, "csv", series)
+    return Response(_text(write_csv, t, angles, session.channels), media_type="text/csv",
                     headers={"Content-Disposition": f'attachment; filename="{session_id}.csv"', **counts})
 
 
 @router.get("/api/sessions/{session_id}/angles.mot", tags=["sessions"], response_class=PlainTextResponse)
 def angles_mot(session_id: str, rt: RuntimeDep, access: Annotated[Access, requires(None)],
                series: Annotated[str, Query(pattern="^(raw|filtered)$")] = "filtered") -> Response:
-    """An OpenSim motion file (degrees). ``NaN``: no pose, or a value outside its joint limits
-    (counted in ``X-Implausible-Samples``)."""
-    session, angles, data, counts = _export(rt.store, session_id, access, "mot", series)
-    return Response(_text(write_mot, data.t, angles, session.channels), media_type="text/plain",
+    """An OpenSim motion file (degrees). ``time``: seconds from the session's first recorded
+    frame (the first row is 0, as in the CSV). ``NaN``: no pose, or a value outside its joint
+    limits (counted in ``X-Implausible-Samples``)."""
+    session, t, angles, counts = _export(rt.store, session_id, access, "mot", series)
+    return Response(_text(write_mot, t, angles, session.channels), media_type="text/plain",
                     headers={"Content-Disposition": f'attachment; filename="{session_id}.mot"', **counts})
 
 
