@@ -1,5 +1,6 @@
 """Keys and invites over REST (``router``): create, list and revoke API keys (admin), list and
-revoke a session's invites (clinician, admin). Creating an invite stays with the other session
+revoke a session's invites (clinician, admin), and list the invites of every open session
+(admin: ``GET /api/invites``, for the admin page). Creating an invite stays with the other session
 routes (``POST /api/sessions/{id}/invites``, service/server/sessions/routes.py).
 
 - A new key's secret is in the create reply only; lists and revocations show records (id, name,
@@ -11,6 +12,10 @@ routes (``POST /api/sessions/{id}/invites``, service/server/sessions/routes.py).
 - Invites follow the one ownership rule (service/server/sessions/rules.py): a session the caller
   may not read answers 404, as a missing one; a device that created the session still may not
   manage its invites (403), as it may not create them.
+- ``GET /api/invites`` covers the sessions that are not over (created, recording, waiting): an
+  ended session's invites can no longer open anything, and the list stays bounded by the
+  sessions in progress (at most ``OPEN_SESSIONS_LISTED``, newest first) however long the store
+  has been running. One session's full history stays with its own route.
 - Every action is written to the audit log with the caller's actor (``key:<id>``), never a secret.
 
 Keys and invites share this module rather than joining sessions/routes.py: both are credentials
@@ -30,10 +35,11 @@ from service.server.access import Access, Role, allowed, requires
 from service.server.runtime import Runtime, RuntimeDep
 from service.server.sessions.models import storable_text
 from service.server.sessions.rules import may_read_session
-from service.store import ApiKey, Invite, NotFoundError, Session
+from service.store import ApiKey, Invite, NotFoundError, Session, SessionState
 from service.store import Role as StoreRole
 
-__all__ = ["InviteRecord", "KeyCreate", "KeyCreated", "KeyOut", "router"]
+__all__ = ["OPEN_SESSIONS_LISTED", "InviteRecord", "KeyCreate", "KeyCreated", "KeyOut", "OpenInvite",
+           "router"]
 
 router = APIRouter()
 
@@ -42,6 +48,9 @@ _ID_PATTERN = r"^[0-9a-f]{12}$"
 KeyId = Annotated[str, Path(pattern=_ID_PATTERN, description="the key's public id (12 hex digits)")]
 InviteId = Annotated[str, Path(pattern=_ID_PATTERN, description="the invite's public id (12 hex digits)")]
 SessionId = Annotated[str, Path(min_length=1, max_length=200)]
+#: The most open sessions whose invites ``GET /api/invites`` lists (newest first).
+OPEN_SESSIONS_LISTED = 500
+_OPEN_STATES = (SessionState.CREATED, SessionState.RECORDING, SessionState.WAITING)
 
 
 class KeyCreate(BaseModel):
@@ -73,6 +82,14 @@ class InviteRecord(BaseModel):
     consumed_at: float | None
     revoked_at: float | None
     state: Literal["active", "expired", "consumed", "revoked"]
+
+
+class OpenInvite(InviteRecord):
+    """An invite of a session in progress, with what the admin page shows of that session."""
+
+    subject: str = Field(description="the session's pseudonym (never a name)")
+    exercise: str
+    session_state: str = Field(description="created, recording or waiting")
 
 
 def _key_out(record: ApiKey) -> KeyOut:
@@ -163,3 +180,30 @@ def revoke_invite(session_id: SessionId, invite_id: InviteId, rt: RuntimeDep,
                    detail={"invite": invite_id, "sockets_closed": closed})
     revoked = next(i for i in rt.store.list_invites(session_id) if i.id == invite_id)
     return _invite_out(revoked, time.time())
+
+
+@router.get("/api/invites", tags=["admin"])
+def list_open_invites(rt: RuntimeDep, access: Annotated[Access, requires("admin")]) -> list[OpenInvite]:
+    """The invites of every session not yet over (created, recording, waiting), newest session
+    first, each session's invites oldest first, used, expired and revoked ones included; never a
+    token. Revoke one with ``DELETE /api/sessions/{id}/invites/{invite_id}``."""
+    sessions = _open_sessions(rt)
+    now = time.time()
+    out: list[OpenInvite] = []
+    for session in sessions:
+        with contextlib.suppress(NotFoundError):  # deleted meanwhile
+            for invite in rt.store.list_invites(session.id):
+                out.append(OpenInvite(**_invite_out(invite, now).model_dump(), subject=session.subject,
+                                      exercise=session.exercise, session_state=session.state.value))
+    rt.store.audit(actor=access.actor, action="list_all_invites",
+                   detail={"sessions": len(sessions), "count": len(out)})
+    return out
+
+
+def _open_sessions(rt: Runtime) -> list[Session]:
+    """Up to ``OPEN_SESSIONS_LISTED`` sessions in an open state, newest first."""
+    found: list[Session] = []
+    for state in _OPEN_STATES:
+        found.extend(rt.store.list_sessions(state=state, limit=OPEN_SESSIONS_LISTED).items)
+    found.sort(key=lambda s: s.created_at, reverse=True)
+    return found[:OPEN_SESSIONS_LISTED]

@@ -2,7 +2,10 @@
 
 Everything a page loads comes from this app (the kiosk may be offline; nothing from a CDN):
 
-- ``/``, ``/live``, ``/kiosk``, ``/sessions``: the pages (``service/server/ui/pages/*.html``);
+- ``/``, ``/live``, ``/kiosk``, ``/sessions``, ``/admin``: the pages (``service/server/ui/pages/*.html``;
+  ``/admin``: keys, invites and the audit log for the clinic's IT person, with an admin key);
+- ``/favicon.ico``: a redirect to ``/static/favicon.svg`` (every page links it; browsers that ask
+  for the old name anyway get it rather than a 404);
 - ``/static/...``: our CSS and JavaScript modules (``service/server/ui/static``);
 - ``/vendor/<name>/...``: the built files of the npm packages in ``service/server/ui/package.json``
   (installed by ``scripts/setup`` with ``npm ci`` into ``service/server/ui/node_modules``, never
@@ -38,7 +41,7 @@ from service.server.runtime import RuntimeDep
 __all__ = ["PAGES", "VENDORED", "WEB", "router", "serve_files", "vendor_missing"]
 
 WEB = Path(__file__).with_name("ui")
-PAGES = ("live", "kiosk", "sessions")
+PAGES = ("live", "kiosk", "sessions", "admin")
 #: URL name -> (npm package, folder of it that is served, its licence file)
 VENDORED: dict[str, tuple[str, str, str]] = {
     "mediapipe-pose": ("@mediapipe/pose", "", "README.md"),  # Apache-2.0 (package.json "license")
@@ -77,6 +80,13 @@ router = APIRouter()
 @router.get("/", include_in_schema=False)
 def index() -> FileResponse:
     return FileResponse(WEB / "pages" / "index.html")
+
+
+@router.get("/favicon.ico", include_in_schema=False)
+def favicon() -> RedirectResponse:
+    """The icon is an SVG (``static/favicon.svg``, linked from every page); this answers the
+    browsers that ask for ``/favicon.ico`` regardless."""
+    return RedirectResponse("/static/favicon.svg", status_code=302)
 
 
 @router.get("/docs", include_in_schema=False)
