@@ -14,6 +14,7 @@ from service.server.app import create_app
 from service.server.settings import Settings
 from service.store import SqliteStore
 from tests.service.serving import instance, running, wait_ready
+from tests.stores import backend, make_store, pg_run_database, pg_url  # noqa: F401  (fixtures)
 
 SQUAT = Path(__file__).resolve().parents[1] / "examples" / "squat_soma.npz"
 

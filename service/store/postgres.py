@@ -135,6 +135,7 @@ class PostgresStore:
         if subject_key is not None and len(subject_key) != 32:
             raise ValueError(f"subject_key: expected 32 bytes, got {len(subject_key)}")
         self.url_description = describe_url(url)
+        self._url = url
         self.data_dir = Path(data_dir)
         self._clock, self._kdf, self._timeout = clock, kdf, float(timeout_s)
         self._closed = threading.Event()
@@ -162,6 +163,11 @@ class PostgresStore:
         except BaseException:
             self.close()
             raise
+
+    @property
+    def conninfo(self) -> str:
+        """The URL the store connects with (it may hold a password: never log it)."""
+        return self._url
 
     def __repr__(self) -> str:
         state = "closed" if self._closed.is_set() else "open"
@@ -506,9 +512,9 @@ class PostgresStore:
         transaction; then VACUUM the tables that held them (``vacuum``)."""
         subject = check_text("subject", subject, max_len=64, required=True)
         with self._tx() as conn:
-            rows = conn.execute("DELETE FROM sessions WHERE subject = %s RETURNING id, n_frames, created_at",
-                                (subject,)).fetchall()
-            rows.sort(key=lambda r: (r["created_at"], r["id"]))
+            rows = conn.execute("DELETE FROM sessions WHERE subject = %s RETURNING id, n_frames, created_at, "
+                                "made_seq", (subject,)).fetchall()
+            rows.sort(key=lambda r: (r["created_at"], r["made_seq"]))  # creation order, as on SQLite
             ids = tuple(str(r["id"]) for r in rows)
             n_frames = sum(int(r["n_frames"]) for r in rows)
             entry = sql.insert_audit(conn, self._clock(), actor, "erase_subject", None, self._ref(subject),

@@ -1,22 +1,25 @@
-"""The session store on SQLite: sessions, frame batches, summaries, keys, invites, audit log,
-erasure and schema migrations. A clock is injected; nothing sleeps."""
+"""The session store on both backends (SQLite, PostgreSQL: ``tests/stores.py``): sessions,
+frame batches, summaries, keys, invites, audit log, erasure and schema migrations. A clock is
+injected; nothing sleeps. Tests that take ``store`` or ``make_store`` run once per backend;
+the WAL, file and SQLite-migration tests are SQLite's own, the PostgreSQL migration tests its own."""
 
 from __future__ import annotations
 
 import hashlib
 import importlib.metadata
 import os
+import socket
 import sqlite3
 import stat
 import threading
 import time
-from collections.abc import Iterator
+import uuid
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import closing
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import psycopg
 import pytest
 
 import service.store
@@ -34,17 +37,23 @@ from service.store import (
     SessionStateError,
     SqliteStore,
     StoreClosedError,
+    StoreError,
+    StoreUnavailableError,
     provenance_for,
 )
 from service.store.keys import Kdf
 from service.store.migrate import Migration, load_migrations, migrate, split_statements
+from service.store.pg_migrate import load_pg_migrations
+from service.store.postgres import PostgresStore, describe_url
 from service.store.sqlite import DB_FILENAME
+from tests.stores import execute_raw, raw_errors, url_with_schema
 
 FAST_KDF = Kdf(n=2**10)  # the default (2**14) costs ~40 ms per hash; one test uses it
 INFO = StreamInfo(estimator="test", skeleton="SOMA", table="soma_gemx", segments=("a", "b", "c"),
                   keypoint_names=("nose", "wrist"), rest=np.eye(3)[None].repeat(3, 0), up=(0.0, 1.0, 0.0))
 CHANNELS = ("knee_flexion_r", "knee_flexion_l")
 CONSENT = {"given": True, "form": "v2", "by": "clinician-7"}
+AnyStore = SqliteStore | PostgresStore
 
 
 class Clock:
@@ -61,12 +70,13 @@ def clock() -> Clock:
 
 
 @pytest.fixture
-def store(tmp_path: Path, clock: Clock) -> Iterator[SqliteStore]:
-    with SqliteStore(tmp_path, clock=clock, kdf=FAST_KDF) as s:
-        yield s
+def store(make_store: Any, clock: Clock) -> AnyStore:
+    """A store of each backend (closed by ``make_store`` after the test)."""
+    s: AnyStore = make_store(clock=clock, kdf=FAST_KDF)
+    return s
 
 
-def new_session(store: SqliteStore, subject: str = "P001", exercise: str = "squat", *,
+def new_session(store: AnyStore, subject: str = "P001", exercise: str = "squat", *,
                 start: bool = False, notes: str = "") -> Session:
     s = store.create_session(subject=subject, exercise=exercise, notes=notes, consent=CONSENT,
                              provenance={"source": "camera 0"})
@@ -85,13 +95,26 @@ def batch(rng: np.random.Generator, t0: float, n: int, *, root: bool = True,
                        keypoints=rng.random((n, 2, 3)) * 640 if keypoints else None)
 
 
-def db_bytes(store: SqliteStore) -> bytes:
-    return b"".join(p.read_bytes() for p in store.data_dir.glob(DB_FILENAME + "*") if p.is_file())
+def db_bytes(store: AnyStore) -> bytes:
+    """What the database holds: SQLite's files as bytes on disk; on PostgreSQL every row of every
+    table of the store's schema as text (bytea as hex, so arrays are checked as hex too)."""
+    if isinstance(store, SqliteStore):
+        return b"".join(p.read_bytes() for p in store.data_dir.glob(DB_FILENAME + "*") if p.is_file())
+    tables = [r[0] for r in execute_raw(store, "SELECT table_name FROM information_schema.tables "
+                                               "WHERE table_schema = current_schema()")]
+    return b"".join(str(r[0] or "").encode() for t in tables
+                    for r in execute_raw(store, f"SELECT string_agg(x::text, '') FROM {t} x"))
+
+
+def stored(store: AnyStore, data: bytes) -> bool:
+    """Whether ``data`` (text or raw array bytes) is in the database (``db_bytes``)."""
+    raw = db_bytes(store)
+    return data in raw if isinstance(store, SqliteStore) else (data in raw or data.hex().encode() in raw)
 
 
 # -- sessions ----------------------------------------------------------------------------------
 
-def test_create_and_get(store: SqliteStore, clock: Clock) -> None:
+def test_create_and_get(store: AnyStore, clock: Clock) -> None:
     s = store.create_session(subject="  P001 ", exercise="gait", notes="left knee\nafter surgery",
                              consent=CONSENT, provenance={"table": {"id": "soma_gemx"}})
     got = store.get_session(s.id)
@@ -115,14 +138,14 @@ def test_create_and_get(store: SqliteStore, clock: Clock) -> None:
     ({"provenance": {"x": float("nan")}}, "provenance: expected JSON-serialisable data"),
     ({"provenance": {"x": object()}}, "provenance: expected JSON-serialisable data"),
 ])
-def test_create_refuses_bad_input(store: SqliteStore, kwargs: dict[str, Any], match: str) -> None:
+def test_create_refuses_bad_input(store: AnyStore, kwargs: dict[str, Any], match: str) -> None:
     args: dict[str, Any] = {"subject": "P1", "exercise": "", "consent": CONSENT, "provenance": {}}
     with pytest.raises(ValueError, match=match):
         store.create_session(**(args | kwargs))
     assert store.list_sessions().total == 0
 
 
-def test_list_filters_and_paging(store: SqliteStore, clock: Clock) -> None:
+def test_list_filters_and_paging(store: AnyStore, clock: Clock) -> None:
     made = []
     for i in range(7):
         clock.now = 1000.0 + 100 * i
@@ -154,7 +177,7 @@ ALLOWED = {SessionState.CREATED: {"start"}, SessionState.RECORDING: {"stop", "in
            SessionState.STOPPED: set(), SessionState.INTERRUPTED: set()}
 
 
-def session_in(store: SqliteStore, state: SessionState) -> str:
+def session_in(store: AnyStore, state: SessionState) -> str:
     s = new_session(store, start=state is not SessionState.CREATED)
     if state is SessionState.STOPPED:
         store.stop_session(s.id)
@@ -166,7 +189,7 @@ def session_in(store: SqliteStore, state: SessionState) -> str:
     return s.id
 
 
-def do(store: SqliteStore, op: str, sid: str) -> None:
+def do(store: AnyStore, op: str, sid: str) -> None:
     if op == "start":
         store.start_session(sid, stream=INFO, channels=CHANNELS)
     elif op == "stop":
@@ -183,7 +206,7 @@ def do(store: SqliteStore, op: str, sid: str) -> None:
 
 @pytest.mark.parametrize("state", list(SessionState), ids=lambda s: s.value)
 @pytest.mark.parametrize("op", OPS)
-def test_state_transitions_are_checked(store: SqliteStore, state: SessionState, op: str) -> None:
+def test_state_transitions_are_checked(store: AnyStore, state: SessionState, op: str) -> None:
     sid = session_in(store, state)
     if op in ALLOWED[state]:
         do(store, op, sid)
@@ -195,7 +218,7 @@ def test_state_transitions_are_checked(store: SqliteStore, state: SessionState, 
     assert store.get_session(sid).state is state
 
 
-def test_transition_messages_and_times(store: SqliteStore, clock: Clock) -> None:
+def test_transition_messages_and_times(store: AnyStore, clock: Clock) -> None:
     s = new_session(store)
     with pytest.raises(SessionStateError, match="cannot go to stopped from created; expected the session "
                                                 "to be recording"):
@@ -220,7 +243,7 @@ def test_transition_messages_and_times(store: SqliteStore, clock: Clock) -> None
 
 # -- frame batches -----------------------------------------------------------------------------
 
-def test_batches_round_trip_exactly(store: SqliteStore) -> None:
+def test_batches_round_trip_exactly(store: AnyStore) -> None:
     rng = np.random.default_rng(42)
     sid = new_session(store, start=True).id
     parts, t0 = [], 10.0
@@ -241,15 +264,13 @@ def test_batches_round_trip_exactly(store: SqliteStore) -> None:
     assert np.isnan(got.root[parts[0].n + 1]).all()  # type: ignore[index]  # batch 1 has no root
     s = store.get_session(sid)
     assert (s.n_frames, s.t_first, s.t_last) == (want.n, 10.0, float(want.t[-1]))
-    with closing(sqlite3.connect(store.path)) as conn:
-        rows = conn.execute("SELECT count(*) FROM frame_batches").fetchone()[0]
-    assert rows == 12  # one row per batch
+    assert execute_raw(store, "SELECT count(*) FROM frame_batches") == [(12,)]  # one row per batch
     window = store.read_series(sid, start_s=float(want.t[30]), end_s=float(want.t[80]))
     np.testing.assert_array_equal(window.t, want.t[30:81])
     np.testing.assert_array_equal(window.R, want.R[30:81])
 
 
-def test_append_checks_layout_and_time(store: SqliteStore) -> None:
+def test_append_checks_layout_and_time(store: AnyStore) -> None:
     rng = np.random.default_rng(1)
     sid = new_session(store, start=True).id
     store.append_frames(sid, batch(rng, 1.0, 5))
@@ -293,7 +314,7 @@ def test_frame_series_checks_its_fields(field: str, value: Any, match: str) -> N
 
 # -- summaries ---------------------------------------------------------------------------------
 
-def test_summaries(store: SqliteStore, clock: Clock) -> None:
+def test_summaries(store: AnyStore, clock: Clock) -> None:
     sid = new_session(store).id
     assert store.get_summary(sid) is None
     store.put_summary(sid, {"rom_deg": {"knee_flexion_r": 92.5}}, version="1")
@@ -309,22 +330,21 @@ def test_summaries(store: SqliteStore, clock: Clock) -> None:
 
 # -- API keys and invites ----------------------------------------------------------------------
 
-def test_api_keys_are_hashed_and_verified(tmp_path: Path) -> None:
-    with SqliteStore(tmp_path) as store:  # the default scrypt parameters
+def test_api_keys_are_hashed_and_verified(make_store: Any) -> None:
+    with make_store() as store:  # the default scrypt parameters
         made = {role: store.create_api_key(name=f"{role.value} key", role=role) for role in Role}
         for role, (record, key) in made.items():
             assert key.startswith(f"jak_{record.id}_") and len(key) >= 50
             verified = store.verify_api_key(key)
             assert verified is not None and verified.role is role and verified.id == record.id
         raw = db_bytes(store)
-        with closing(sqlite3.connect(store.path)) as conn:
-            row = conn.execute("SELECT kdf, length(salt), length(hash) FROM api_keys").fetchone()
-    assert row == ("scrypt:16384:8:1", 16, 32)
+        rows = execute_raw(store, "SELECT kdf, length(salt), length(hash) FROM api_keys")
+    assert rows == [("scrypt:16384:8:1", 16, 32)] * 3
     for _, key in made.values():
         assert key.encode() not in raw and key.split("_", 2)[2].encode() not in raw
 
 
-def test_bad_and_revoked_keys_fail(store: SqliteStore, clock: Clock) -> None:
+def test_bad_and_revoked_keys_fail(store: AnyStore, clock: Clock) -> None:
     record, key = store.create_api_key(name="tablet 3", role=Role.DEVICE)
     clock.now += 1
     other_record, other = store.create_api_key(name="dr x", role=Role.CLINICIAN)
@@ -347,7 +367,7 @@ def test_bad_and_revoked_keys_fail(store: SqliteStore, clock: Clock) -> None:
         store.create_api_key(name=" ", role=Role.ADMIN)
 
 
-def test_invites_expire_are_scoped_and_single_use(store: SqliteStore, clock: Clock) -> None:
+def test_invites_expire_are_scoped_and_single_use(store: AnyStore, clock: Clock) -> None:
     sid = new_session(store).id
     invite, token = store.create_invite(sid, ttl_s=600, scopes=frozenset({InviteScope.INGEST}))
     assert token.startswith(f"jai_{invite.id}_") and token.encode() not in db_bytes(store)
@@ -391,7 +411,7 @@ def test_invites_expire_are_scoped_and_single_use(store: SqliteStore, clock: Clo
 
 # -- audit log, deletion, erasure --------------------------------------------------------------
 
-def test_audit_log_is_append_only(store: SqliteStore, clock: Clock) -> None:
+def test_audit_log_is_append_only(store: AnyStore, clock: Clock) -> None:
     sid = new_session(store).id
     e1 = store.audit(actor="key:abc", action="read", session_id=sid, subject="P001")
     clock.now += 1
@@ -401,17 +421,16 @@ def test_audit_log_is_append_only(store: SqliteStore, clock: Clock) -> None:
     assert store.list_audit(action="read").items == (e1,)
     assert store.list_audit(actor="key:def", session_id=sid).items == (e2,)
     assert store.list_audit(limit=1, offset=1).items == (e1,)
-    conn = sqlite3.connect(store.path)
-    with pytest.raises(sqlite3.DatabaseError, match="append-only"):
-        conn.execute("DELETE FROM audit_log")
-    with pytest.raises(sqlite3.DatabaseError, match="append-only"):
-        conn.execute("UPDATE audit_log SET actor = 'someone else'")
-    conn.close()
+    for statement in ("DELETE FROM audit_log", "UPDATE audit_log SET actor = 'someone else'",
+                      *(["TRUNCATE audit_log"] if isinstance(store, PostgresStore) else [])):
+        with pytest.raises(raw_errors, match="append-only"):
+            execute_raw(store, statement)
+    assert store.list_audit().items == (e2, e1)
     with pytest.raises(ValueError, match="actor: expected a non-empty string"):
         store.audit(actor="", action="read")
 
 
-def test_delete_session(store: SqliteStore) -> None:
+def test_delete_session(store: AnyStore) -> None:
     s = new_session(store, start=True)
     store.append_frames(s.id, batch(np.random.default_rng(2), 0.0, 10))
     store.put_summary(s.id, {"x": 1}, version="1")
@@ -427,7 +446,7 @@ def test_delete_session(store: SqliteStore) -> None:
         store.delete_session(s.id, actor="key:admin")
 
 
-def test_erase_subject_removes_the_data_and_keeps_the_log(store: SqliteStore) -> None:
+def test_erase_subject_removes_the_data_and_keeps_the_log(store: AnyStore) -> None:
     rng = np.random.default_rng(3)
     gone = [new_session(store, "P-ERASE", start=True, notes=f"erase-marker-{i}") for i in range(2)]
     kept = new_session(store, "P-KEEP", start=True, notes="keep-marker")
@@ -453,15 +472,14 @@ def test_erase_subject_removes_the_data_and_keeps_the_log(store: SqliteStore) ->
     assert [e.action for e in log.items] == ["erase_subject", "read", "read"]  # the log is kept
     assert log.items[0].id == report.audit_id
     assert log.items[0].detail == {"sessions": [s.id for s in gone], "n_frames": 40}
-    conn = sqlite3.connect(store.path)
     for table in ("frame_batches", "summaries", "invites"):
-        assert conn.execute(f"SELECT count(*) FROM {table}").fetchone()[0] == (table != "invites")
-    conn.close()
-    raw = db_bytes(store)  # secure_delete + WAL checkpoint: nothing left in the files
-    assert b"keep-marker" in raw and frames[kept.id].R.tobytes()[:36] in raw
+        assert execute_raw(store, f"SELECT count(*) FROM {table}") == [(int(table != "invites"),)]
+    # SQLite: secure_delete + WAL checkpoint, nothing left in the files; PostgreSQL: in no row
+    assert report.wal_checkpointed is True
+    assert stored(store, b"keep-marker") and stored(store, frames[kept.id].R.tobytes()[:36])
     for s in gone:
-        assert s.notes.encode() not in raw
-        assert frames[s.id].raw.tobytes()[:16] not in raw
+        assert not stored(store, s.notes.encode())
+        assert not stored(store, frames[s.id].raw.tobytes()[:16])
     assert store.erase_subject("P-NOBODY", actor="key:admin").session_ids == ()
 
 
@@ -573,7 +591,138 @@ def test_migration_files_are_checked(tmp_path: Path) -> None:
     assert [m.version for m in load_migrations()] == [1, 2, 3]
 
 
-def test_threads_share_the_store(store: SqliteStore) -> None:
+# -- PostgreSQL: its migrations, replicas sharing one database, an unavailable server ----------
+
+def test_pg_migrations_apply_once_and_reopen_is_a_no_op(pg_url: str, tmp_path: Path) -> None:
+    with PostgresStore(pg_url, data_dir=tmp_path) as s:
+        assert s.applied == [1] and s.schema_version == 1
+        sid = new_session(s).id
+        assert execute_raw(s, "SELECT version, name FROM schema_version") == [(1, "initial")]
+        kinds = dict(execute_raw(s, "SELECT column_name, data_type FROM information_schema.columns "
+                                    "WHERE table_schema = current_schema() AND table_name = 'frame_batches'"))
+        assert {kinds[c] for c in ("t", "valid", "raw", "filtered", "rotations", "root", "keypoints")} == {
+            "bytea"}
+    with PostgresStore(pg_url, data_dir=tmp_path) as s:
+        assert s.applied == [] and s.schema_version == 1 and s.get_session(sid).subject == "P001"
+    assert [m.version for m in load_pg_migrations()] == [1]
+
+
+def test_pg_a_newer_or_foreign_schema_is_refused(pg_url: str, tmp_path: Path) -> None:
+    with PostgresStore(pg_url, data_dir=tmp_path) as s:
+        execute_raw(s, "INSERT INTO schema_version VALUES (2, 'future', 0)")
+    with pytest.raises(SchemaVersionError, match=r"schema version 2 is newer than this software knows "
+                                                 r"\(up to 1\); upgrade jointangles"):
+        PostgresStore(pg_url, data_dir=tmp_path)
+    with psycopg.connect(pg_url, autocommit=True) as conn:
+        conn.execute("DROP TABLE schema_version")
+    with pytest.raises(SchemaVersionError, match=r"not a jointangles store \(tables \['api_keys', "):
+        PostgresStore(pg_url, data_dir=tmp_path)
+
+
+def test_pg_migrations_run_in_one_transaction_and_a_failing_one_rolls_all_back(
+        pg_url: str, tmp_path: Path) -> None:
+    base = load_pg_migrations()
+    extra = Migration(2, "extra", ("CREATE TABLE extra (x integer); INSERT INTO extra VALUES (1);",))
+    bad = Migration(3, "bad", ("CREATE TABLE more (x integer); INSERT INTO nowhere VALUES (1);",))
+    with pytest.raises(psycopg.errors.UndefinedTable, match='relation "nowhere" does not exist'):
+        PostgresStore(pg_url, data_dir=tmp_path, migrations=[*base, extra, bad])
+    with psycopg.connect(pg_url, autocommit=True) as conn:  # nothing at all: not even 0001
+        assert conn.execute("SELECT count(*) FROM information_schema.tables "
+                            "WHERE table_schema = current_schema()").fetchone() == (0,)
+    with PostgresStore(pg_url, data_dir=tmp_path, migrations=[*base, extra]) as s:
+        assert s.applied == [1, 2] and execute_raw(s, "SELECT x FROM extra") == [(1,)]
+    with pytest.raises(ValueError, match="expected migration 0001 next, found 0002"):
+        (tmp_path / "m").mkdir()
+        (tmp_path / "m" / "0002_x.sql").write_text("SELECT 1;")
+        load_pg_migrations(tmp_path / "m")
+
+
+def test_pg_replicas_share_sessions_and_an_invite_is_consumed_once(pg_url: str, tmp_path: Path) -> None:
+    """Two stores on one database, as two API replicas: what one writes the other reads, and a
+    token redeemed on both at once succeeds on exactly one."""
+    with (PostgresStore(pg_url, data_dir=tmp_path, kdf=FAST_KDF) as a,
+          PostgresStore(pg_url, data_dir=tmp_path, kdf=FAST_KDF) as b):
+        sid = new_session(a, start=True).id
+        rng = np.random.default_rng(9)
+        for k in range(5):  # both append the same batch at once: the row lock lets exactly one in
+            same = batch(rng, 10.0 * k, 3)
+            with ThreadPoolExecutor(max_workers=2) as pool:
+                done = [pool.submit(st.append_frames, sid, same) for st in (a, b)]
+            errors = [f.exception() for f in done]
+            assert sum(e is None for e in errors) == 1, errors
+            assert all(e is None or (isinstance(e, ValueError) and "start after" in str(e)) for e in errors)
+        assert b.read_series(sid).n == 15 and a.get_session(sid).n_frames == 15
+        assert execute_raw(a, "SELECT seq FROM frame_batches ORDER BY seq") == [(i,) for i in range(5)]
+        for _ in range(5):
+            _, token = a.create_invite(sid, ttl_s=60, scopes=frozenset({InviteScope.INGEST}))
+            with ThreadPoolExecutor(max_workers=2) as pool:
+                got = list(pool.map(lambda st, tok=token: st.consume_invite(tok), [a, b]))
+            assert sum(g is not None for g in got) == 1, got
+        b.audit(actor="key:b", action="read", session_id=sid, subject="P001")
+        assert a.list_audit(subject="P001").items[0].actor == "key:b"  # the same subject key
+
+
+def test_pg_a_replica_with_another_subject_key_is_refused(pg_url: str, tmp_path: Path) -> None:
+    PostgresStore(pg_url, data_dir=tmp_path / "one").close()
+    with pytest.raises(StoreError, match=r"subject key in .*two is not the one this database was created "
+                                         r"with; copy audit-subject\.key"):
+        PostgresStore(pg_url, data_dir=tmp_path / "two")
+    key = (tmp_path / "one" / "audit-subject.key").read_bytes()
+    (tmp_path / "two" / "audit-subject.key").write_bytes(key)
+    PostgresStore(pg_url, data_dir=tmp_path / "two").close()
+
+
+def test_pg_an_unreachable_server_is_unavailable_and_no_password_is_shown(tmp_path: Path) -> None:
+    with socket.socket() as sock:  # a port nothing listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    url = f"postgresql://jt:s3cret-pw@127.0.0.1:{port}/jointangles"
+    with pytest.raises(StoreUnavailableError, match=f"PostgreSQL 127.0.0.1:{port}/jointangles is "
+                                                    "unavailable: .*retry") as info:
+        PostgresStore(url, data_dir=tmp_path, timeout_s=1.0)
+    assert "s3cret" not in str(info.value) and describe_url(url) == f"127.0.0.1:{port}/jointangles"
+    with pytest.raises(ValueError, match="url: expected postgresql://"):
+        PostgresStore("mysql://x", data_dir=tmp_path)
+
+
+def test_pg_a_database_going_away_is_unavailable_then_serves_again(pg_run_database: str,
+                                                                   tmp_path: Path) -> None:
+    """The database refuses connections and its sessions are cut (as in a restart): every call
+    raises ``StoreUnavailableError`` (the app's 503) until it is back, then the pool reconnects."""
+    name = f"jt_down_{uuid.uuid4().hex[:8]}"
+    with psycopg.connect(pg_run_database, autocommit=True) as admin:
+        admin.execute(f'CREATE DATABASE "{name}"')
+    url = url_with_schema(psycopg.conninfo.make_conninfo(pg_run_database, dbname=name), "public")
+    try:
+        with PostgresStore(url, data_dir=tmp_path, kdf=FAST_KDF, timeout_s=1.0) as store:
+            sid = new_session(store).id
+            with psycopg.connect(pg_run_database, autocommit=True) as admin:
+                admin.execute(f'ALTER DATABASE "{name}" WITH ALLOW_CONNECTIONS false')
+                admin.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s",
+                              (name,))
+            for call in (lambda: store.get_session(sid), lambda: store.list_sessions(),
+                         lambda: store.create_session(subject="P2", consent={}, provenance={})):
+                with pytest.raises(StoreUnavailableError, match=f"PostgreSQL .*/{name} is unavailable"):
+                    call()
+            with psycopg.connect(pg_run_database, autocommit=True) as admin:
+                admin.execute(f'ALTER DATABASE "{name}" WITH ALLOW_CONNECTIONS true')
+            deadline = time.monotonic() + 30
+            while True:
+                try:
+                    assert store.get_session(sid).subject == "P001"
+                    break
+                except StoreUnavailableError:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.2)
+            assert store.list_sessions().total == 1
+    finally:
+        with psycopg.connect(pg_run_database, autocommit=True) as admin:
+            admin.execute(f'ALTER DATABASE "{name}" WITH ALLOW_CONNECTIONS true')
+            admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def test_threads_share_the_store(store: AnyStore) -> None:
     sids = [new_session(store, subject=f"T{i}", start=True).id for i in range(6)]
     seen: set[int] = set()
 
@@ -593,11 +742,15 @@ def test_threads_share_the_store(store: SqliteStore) -> None:
         t = threading.Thread(target=store.list_sessions)
         t.start()
         t.join()
-    assert len(store._conns) <= 2
+    if isinstance(store, SqliteStore):
+        assert len(store._conns) <= 2
+    else:  # the pool's connections, whatever the threads
+        assert len(execute_raw(store, "SELECT pid FROM pg_stat_activity WHERE application_name = "
+                                      "'jointangles' AND datname = current_database()")) <= 8
 
 
-def test_closed_store_refuses_calls(tmp_path: Path) -> None:
-    s = SqliteStore(tmp_path)
+def test_closed_store_refuses_calls(make_store: Any) -> None:
+    s = make_store()
     s.close()
     s.close()
     with pytest.raises(StoreClosedError, match="closed"):

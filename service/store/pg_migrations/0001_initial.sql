@@ -27,7 +27,8 @@ CREATE TABLE sessions (
     t_first      double precision,
     t_last       double precision,
     resume_until double precision,                   -- waiting: the grace's deadline
-    lease_until  double precision                    -- recording: the recorder's lease
+    lease_until  double precision,                   -- recording: the recorder's lease
+    made_seq     bigint GENERATED ALWAYS AS IDENTITY -- creation order (ties of created_at)
 );
 CREATE INDEX sessions_by_created ON sessions (created_at);
 CREATE INDEX sessions_by_subject ON sessions (subject, created_at);

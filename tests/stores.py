@@ -1,0 +1,148 @@
+"""The store backends the tests run against: SQLite in the test's folder and PostgreSQL.
+
+PostgreSQL's address comes from ``JOINTANGLES_TEST_DATABASE`` (default
+``postgresql://127.0.0.1:5432/test``, used when it answers). Each test run creates a database
+of its own on that server (``jointangles_test_<pid>_<hex>``) and drops it at the end; each
+test gets a fresh schema in it (the store's URL selects it through ``search_path``), dropped
+after the test. Where the server does not answer, PostgreSQL tests skip with how to start one;
+under ``CI=true`` they fail instead.
+
+Fixtures: ``backend`` ("sqlite", "postgres"; a test that takes it runs once per backend),
+``make_store(**kwargs)`` (a store of the test's backend, closed after the test), ``pg_url``
+(a fresh schema's URL) and ``pg_run_database`` (the run's database URL).
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import sqlite3
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+from urllib.parse import quote
+
+import psycopg
+import pytest
+
+from service.store import SqliteStore
+from service.store.postgres import PostgresStore
+
+__all__ = ["BACKENDS", "backend", "execute_raw", "make_store", "pg_run_database", "pg_url",
+           "postgres_or_skip", "raw_errors", "url_with_schema"]
+
+DEFAULT_TEST_DATABASE = "postgresql://127.0.0.1:5432/test"
+BACKENDS = ("sqlite", "postgres")
+HOW_TO_START = ("start PostgreSQL 15 on 127.0.0.1:5432 with trust auth and a database 'test' (Debian: "
+                "apt-get install postgresql, then createdb test; or `docker compose -f deploy/compose.yaml "
+                "up postgres`), or point JOINTANGLES_TEST_DATABASE at one")
+#: What a raw statement the store's schema refuses raises, on either backend.
+raw_errors = (sqlite3.DatabaseError, psycopg.Error)
+
+
+def database_url_for_tests() -> str:
+    return os.environ.get("JOINTANGLES_TEST_DATABASE", "").strip() or DEFAULT_TEST_DATABASE
+
+
+def postgres_or_skip(url: str) -> None:
+    """Skip (fail under CI=true) unless the server at ``url`` answers."""
+    try:
+        with psycopg.connect(url, connect_timeout=3, autocommit=True) as conn:
+            conn.execute("SELECT 1")
+    except psycopg.Error as exc:
+        message = f"PostgreSQL at {url} does not answer ({str(exc).strip()[:200]}): {HOW_TO_START}"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(message, pytrace=False)
+        pytest.skip(message)
+
+
+def _with_dbname(url: str, dbname: str) -> str:
+    params = psycopg.conninfo.conninfo_to_dict(url)
+    params["dbname"] = dbname
+    return psycopg.conninfo.make_conninfo("", **params)
+
+
+def url_with_schema(url: str, schema: str) -> str:
+    """``url`` (a URL or key=value conninfo) with ``search_path`` set to ``schema``, as a URL."""
+    params = psycopg.conninfo.conninfo_to_dict(url)
+    auth = ""
+    if params.get("user"):
+        auth = quote(str(params["user"]), safe="")
+        if params.get("password"):
+            auth += ":" + quote(str(params["password"]), safe="")
+        auth += "@"
+    host = params.get("host") or "127.0.0.1"
+    port = params.get("port") or 5432
+    return (f"postgresql://{auth}{host}:{port}/{quote(str(params.get('dbname') or ''), safe='')}"
+            f"?options={quote(f'-csearch_path={schema}', safe='')}")
+
+
+@pytest.fixture(scope="session")
+def pg_run_database() -> Iterator[str]:
+    """This run's own database (conninfo), dropped when the run ends."""
+    admin = database_url_for_tests()
+    postgres_or_skip(admin)
+    name = f"jointangles_test_{os.getpid()}_{secrets.token_hex(4)}"
+    with psycopg.connect(admin, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    try:
+        yield _with_dbname(admin, name)
+    finally:
+        with psycopg.connect(admin, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@pytest.fixture
+def pg_url(pg_run_database: str) -> Iterator[str]:
+    """A fresh, empty schema in the run's database: the URL a store of this test opens."""
+    schema = f"t_{uuid.uuid4().hex[:16]}"
+    with psycopg.connect(pg_run_database, autocommit=True) as conn:
+        conn.execute(f"CREATE SCHEMA {schema}")
+    try:
+        yield url_with_schema(pg_run_database, schema)
+    finally:
+        with psycopg.connect(pg_run_database, autocommit=True) as conn:
+            conn.execute(f"DROP SCHEMA IF EXISTS {schema} CASCADE")
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request: pytest.FixtureRequest) -> str:
+    """The store backend of this run of the test ("sqlite" or "postgres")."""
+    return str(request.param)
+
+
+StoreFactory = Callable[..., Any]
+
+
+@pytest.fixture
+def make_store(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[StoreFactory]:
+    """``make_store(**kwargs)``: a store of the test's backend on the test's own database (the
+    same one on every call, like reopening a data directory); all are closed after the test.
+    SQLite lives in ``tmp_path / "data"``; PostgreSQL keeps its subject key there."""
+    url = request.getfixturevalue("pg_url") if backend == "postgres" else None
+    made: list[Any] = []
+
+    def make(**kwargs: Any) -> Any:
+        data = kwargs.pop("data_dir", tmp_path / "data")
+        store = SqliteStore(data, **kwargs) if url is None else PostgresStore(url, data_dir=data, **kwargs)
+        made.append(store)
+        return store
+
+    yield make
+    for store in made:
+        store.close()
+
+
+def execute_raw(store: Any, statement: str) -> list[tuple[Any, ...]]:
+    """Run one SQL statement on the store's database outside the store (its own connection,
+    committed), as an operator or an attacker with database access would; the rows it returns."""
+    if isinstance(store, SqliteStore):
+        conn = sqlite3.connect(store.path, isolation_level=None)
+        try:
+            return [tuple(r) for r in conn.execute(statement).fetchall()]
+        finally:
+            conn.close()
+    with psycopg.connect(store.conninfo, autocommit=True) as pg:
+        cur = pg.execute(statement)
+        return [tuple(r) for r in cur.fetchall()] if cur.description else []
