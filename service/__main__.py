@@ -131,14 +131,12 @@ def _source(settings: Settings) -> str:
     """``auto``: the local camera 0 if it opens and gives a frame, else the bundled demo clip."""
     if settings.source != "auto":
         return settings.source
-    import cv2
+    from service.capture.sources import probe_camera
 
-    cap = cv2.VideoCapture(0)
-    try:
-        if cap.isOpened() and cap.read()[0]:
-            return "0"
-    finally:
-        cap.release()
+    why_not = probe_camera(0)  # OpenCV's own warnings silenced: this line says it once
+    if why_not is None:
+        return "0"
+    print(f"no local camera (camera 0: {why_not}): serving the bundled demo clip", flush=True)
     return "demo"
 
 
@@ -207,8 +205,24 @@ def _first_key(store: object, settings: Settings) -> None:
         f.write(key + "\n")
     print(f"No API keys existed in {settings.data_dir}: created admin key {record.id}, written to\n"
           f"    {path}\n"
-          f"(owner-only). Keep it somewhere safe and delete the file; make per-person keys with\n"
-          f"'python -m service keys create --role clinician'.", flush=True)
+          f"(owner-only). Keep it somewhere safe and delete the file; make per-person keys on the admin\n"
+          f"page (http://{settings.host}:{settings.port}/admin, with that key) or with\n"
+          f"    {keys_command(settings)}", flush=True)
+
+
+def keys_command(settings: Settings, *, role: str = "clinician") -> str:
+    """The ``keys create`` command line that reaches this server's store: its ``--data-dir``
+    (absolute, so any working directory will do) and ``--database`` where the settings have one
+    (a password in it masked: this goes to the console); without them the command would make keys
+    in ``./data``, which the server never reads."""
+    import shlex
+
+    words = ["python", "-m", "service", "keys", "create", "--role", role, "--name", "NAME",
+             "--data-dir", str(Path(settings.data_dir).resolve())]
+    database = getattr(settings, "database", None)
+    if database:
+        words += ["--database", str(database)]
+    return redact_text(shlex.join(words))
 
 
 #: Kernel send buffer of each connection (accepted sockets inherit it from the listener). Angle

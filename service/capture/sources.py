@@ -21,12 +21,17 @@ RECONNECTING (open failed or the source was lost; ``last_error`` says why) -> LI
 a non-looping file that reaches its end is ENDED (not an error); ``close()`` -> CLOSED.
 Sources are read from one thread; ``health()`` and ``close()`` may be called from any thread.
 
+OpenCV's own log (``[ WARN:0@...] cap_v4l.cpp ... can't open camera by index``) is silenced
+around every camera open (``quiet_opencv``): a missing camera is reported once, in our words,
+by ``probe_camera`` (the ``auto`` source of ``serve``) or in ``health().last_error``.
+
 ``open_source(spec)`` picks the kind from a text spec (see there). ``PushSource`` (frames sent
 by a browser from another process) lives in ``service.capture.push`` and follows the same contract.
 """
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import math
 import os
@@ -34,6 +39,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -59,6 +65,8 @@ __all__ = [
     "StreamSource",
     "as_bgr",
     "open_source",
+    "probe_camera",
+    "quiet_opencv",
     "redact_url",
 ]
 
@@ -367,7 +375,8 @@ class CameraSource(_CaptureSource):
         path = self._device_path()
         if path is not None and not os.path.exists(path):
             raise _OpenError(f"cannot open camera {self.device}: no such device ({path})")
-        cap = cv2.VideoCapture(self.device, self._api)
+        with quiet_opencv():
+            cap = cv2.VideoCapture(self.device, self._api)
         if not cap.isOpened():
             cap.release()
             raise _OpenError(f"cannot open camera {self.device}: busy, not a capture device, "
@@ -494,6 +503,38 @@ def _probe_tcp(url: str, timeout: float) -> str | None:
         return f"no answer from {parts.hostname}:{port} within {timeout:g} s"
     except OSError as e:
         return f"cannot connect to {parts.hostname}:{port}: {e.strerror or e}"
+
+
+@contextlib.contextmanager
+def quiet_opencv() -> Iterator[None]:
+    """OpenCV's own log silenced inside the block (process-wide), then restored: its warnings
+    about a camera that cannot be opened would otherwise reach stderr on every start."""
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        yield
+    finally:
+        cv2.utils.logging.setLogLevel(level)
+
+
+def probe_camera(device: int | str = 0, *, api: int | None = None) -> str | None:
+    """None when the local camera ``device`` opens and gives a frame, else why not, in a few
+    words (``"no such device (/dev/video0)"``). OpenCV's own warnings are silenced (the caller
+    says once what happened); on Linux a missing device node is found without asking OpenCV."""
+    camera = CameraSource(device, api=api)
+    path = camera._device_path()
+    if path is not None and not os.path.exists(path):
+        return f"no such device ({path})"
+    with quiet_opencv():
+        cap = cv2.VideoCapture(device, camera._api)
+        try:
+            if not cap.isOpened():
+                return "busy, not a capture device, or no permission"
+            if not cap.read()[0]:
+                return "it opened but gave no frame"
+        finally:
+            cap.release()
+    return None
 
 
 def open_source(spec: str | int, *, loop: bool = False, width: int | None = None,

@@ -4,12 +4,27 @@ answer 401; clinicians and devices may not manage keys; a session's invites are 
 (a device gets 404 for a session it may not read) and a revoked invite's socket closes within a
 second; the CLI and the routes see the same keys. Each failed before service/server/admin.py
 (issue 12, "Keys and invites over REST": the routes did not exist).
+
+Issue 14 item 8 (administration): ``GET /api/invites`` lists the links of every session in
+progress for an admin only; and against ``python -m service serve`` itself, the start-up hint's
+``keys create`` command reaches the server's own store from any working directory (it named no
+``--data-dir``, so keys landed in ``./data``), and a start without a camera prints no OpenCV
+warning (it printed two on every start). Each failed before.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import re
+import shlex
+import signal
+import subprocess
+import sys
+import threading
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
@@ -20,7 +35,7 @@ from websockets.sync.client import connect
 from service.__main__ import main
 from service.store import InviteScope, NotFoundError, Role, SqliteStore
 from tests.security.test_socket_grants import bearer, closed_after, recording
-from tests.service.serving import CONSENT
+from tests.service.serving import CONSENT, free_port, instance, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUAT = ROOT / "examples" / "squat_soma.npz"
@@ -201,3 +216,141 @@ def test_list_invites_in_the_store(store: SqliteStore) -> None:
     assert [i.id for i in listed] == [first.id, second.id]
     assert listed[0].revoked_at is not None and listed[1].revoked_at is None
     assert listed[1].scopes == frozenset(InviteScope)
+
+
+def test_an_admin_lists_the_links_of_sessions_in_progress(server: tuple[str, httpx.Client],
+                                                          store: SqliteStore, admin: tuple[str, str]) -> None:
+    """Open sessions' invites with their pseudonym, never a token; an ended session's are not
+    listed (they open nothing); admin only; audited."""
+    _, http = server
+    clinician = store.create_api_key(name="Dr K", role=Role.CLINICIAN)[1]
+    kiosk = store.create_api_key(name="kiosk 5", role=Role.DEVICE)[1]
+    open_sid = http.post("/api/sessions", headers=bearer(clinician),
+                         json={"subject": "P20", "exercise": "squats", "consent": CONSENT}).json()["id"]
+    ended_sid = recording(http, clinician)
+    stream_only = {"scopes": ["stream"]}
+    made = http.post(f"/api/sessions/{open_sid}/invites", headers=bearer(clinician), json=stream_only)
+    token, invite_id = made.json()["token"], made.json()["invite_id"]
+    http.post(f"/api/sessions/{ended_sid}/invites", headers=bearer(clinician), json=stream_only)
+    assert http.post(f"/api/sessions/{ended_sid}/stop", headers=bearer(clinician)).status_code == 200
+    for key in (clinician, kiosk):
+        assert http.get("/api/invites", headers=bearer(key)).status_code == 403
+    assert http.get("/api/invites").status_code == 401
+    listed = http.get("/api/invites", headers=bearer(admin[1]))
+    assert listed.status_code == 200, listed.text
+    rows = listed.json()
+    fields = ("invite_id", "session_id", "subject", "state", "session_state")
+    assert [tuple(r[f] for f in fields) for r in rows] == [(invite_id, open_sid, "P20", "active", "created")]
+    assert token.split("_", 2)[2] not in listed.text and "token" not in rows[0]
+    audit = http.get("/api/audit", headers=bearer(admin[1]), params={"limit": 5}).json()["items"]
+    assert audit[0]["action"] == "list_all_invites" and audit[0]["actor"] == f"key:{admin[0]}"
+    assert audit[0]["detail"]["count"] == 1
+
+
+# -- against `python -m service serve` ------------------------------------------------------------
+
+
+@dataclass
+class Started:
+    """A ``python -m service serve --source auto`` child, its output so far, split by stream."""
+
+    base: str
+    data_dir: Path
+    proc: subprocess.Popen[str]
+    out: list[str] = field(default_factory=list)
+    err: list[str] = field(default_factory=list)
+
+    def stdout(self) -> str:
+        return "".join(self.out)
+
+    def stderr(self) -> str:
+        return "".join(self.err)
+
+
+def _env_without_settings() -> dict[str, str]:
+    """This process's environment less any ``JOINTANGLES_*`` setting (a data directory, say)."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("JOINTANGLES_")}
+
+
+@pytest.fixture(scope="module")
+def started(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Started]:
+    """The real service on a fresh data directory (a space in its path: the hint must quote it)."""
+    data_dir = tmp_path_factory.mktemp("hint") / "clinic data"
+    port = free_port()
+    env = _env_without_settings() | {"PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service", "serve", "--source", "auto", "--port", str(port),
+         "--data-dir", str(data_dir), "--instance", instance()],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    srv = Started(f"http://127.0.0.1:{port}", data_dir, proc)
+    assert proc.stdout is not None and proc.stderr is not None
+    readers = [threading.Thread(target=lambda f=f, into=into: into.extend(iter(f.readline, "")), daemon=True)
+               for f, into in ((proc.stdout, srv.out), (proc.stderr, srv.err))]
+    for r in readers:
+        r.start()
+
+    def up() -> bool:
+        try:
+            return httpx.get(f"{srv.base}/health", timeout=2).status_code == 200
+        except httpx.TransportError:
+            assert proc.poll() is None, f"the server exited early:\n{srv.stdout()}{srv.stderr()}"
+            return False
+
+    try:
+        wait_for(up, 120, "the server to answer /health", poll_s=0.2)
+        yield srv
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(30)
+        for r in readers:
+            r.join(5)
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def test_the_start_up_hint_makes_keys_in_the_servers_own_store(started: Started, tmp_path: Path) -> None:
+    """Its command, run as printed from another directory, makes a key the running server takes."""
+    lines = [line for line in started.stdout().splitlines() if " keys create " in line]
+    assert len(lines) == 1, started.stdout()
+    words = shlex.split(lines[0])
+    assert words[words.index("--data-dir") + 1] == str(started.data_dir.resolve()), lines[0]
+    assert words[:3] == ["python", "-m", "service"] and "NAME" in words
+    command = [sys.executable, *words[1:]]
+    command[command.index("NAME")] = "Dr Hint"
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    env = _env_without_settings()
+    env["PYTHONPATH"] = str(ROOT)
+    made = subprocess.run(command, cwd=elsewhere, env=env, capture_output=True, text=True, timeout=120)
+    assert made.returncode == 0, made.stderr
+    key = made.stdout.strip().splitlines()[-1]
+    who = httpx.get(f"{started.base}/api/whoami", headers=bearer(key), timeout=10)
+    assert who.status_code == 200 and who.json()["role"] == "clinician", who.text
+    assert not (elsewhere / "data").exists()  # nothing made in the working directory's ./data
+    assert f"http://127.0.0.1:{started.base.rsplit(':', 1)[1]}/admin" in started.stdout()
+
+
+OPENCV_LOG = re.compile(r"\[ *(WARN|ERROR|INFO):|VIDEOIO|cap_v4l|cap_ffmpeg")
+
+
+@pytest.mark.skipif(Path("/dev/video0").exists(), reason="a camera is attached: `auto` opens it")
+def test_a_start_without_a_camera_prints_no_opencv_warning(started: Started) -> None:
+    """``--source auto`` probes camera 0: no OpenCV log line, one line of ours saying what happened."""
+    wait_for(lambda: " keys create " in started.stdout(), 10, "the start-up output")
+    assert not OPENCV_LOG.search(started.stderr()), started.stderr()
+    ours = [line for line in started.stdout().splitlines() if line.startswith("no local camera")]
+    expected = "no local camera (camera 0: no such device (/dev/video0)): serving the bundled demo clip"
+    assert ours == [expected], started.stdout()
+
+
+def test_a_camera_that_is_not_one_is_refused_without_an_opencv_warning() -> None:
+    """``/dev/null`` exists but captures nothing: OpenCV's V4L2 backend warns about it unless the
+    probe silences it (as it does for any real device node that cannot capture)."""
+    probe = ("from service.capture.sources import probe_camera, CameraSource; "
+             "print(probe_camera('/dev/null')); s = CameraSource('/dev/null'); print(s.read(timeout=0.5)); "
+             "print(s.health().last_error); s.close()")
+    done = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    why = "busy, not a capture device, or no permission"
+    assert done.stdout.splitlines() == [why, "None", f"cannot open camera /dev/null: {why}"]
+    assert not OPENCV_LOG.search(done.stderr), done.stderr
