@@ -1,5 +1,6 @@
 """SessionRecorder, recovery after a crash and re-extraction, with real threads and, for the
-crash, a real process killed with SIGKILL in the middle of a session."""
+crash, a real process killed with SIGKILL in the middle of a session; each on both store
+backends (SQLite, PostgreSQL: ``tests/stores.py``)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,6 @@ import multiprocessing as mp
 import os
 import signal
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,7 @@ from service.store import (
     series_as_recording,
 )
 from service.store.keys import Kdf
+from service.store.postgres import PostgresStore
 from tests.service.serving import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -41,12 +42,14 @@ SQUAT = ROOT / "examples" / "squat_soma.npz"
 INFO = StreamInfo(estimator="test", skeleton="SOMA", table="soma_gemx", segments=("a", "b"),
                   keypoint_names=("nose",))
 CHANNELS = ("c0", "c1", "c2")
+AnyStore = SqliteStore | PostgresStore
 
 
 @pytest.fixture
-def store(tmp_path: Path) -> Iterator[SqliteStore]:
-    with SqliteStore(tmp_path, kdf=Kdf(n=2**10)) as s:
-        yield s
+def store(make_store: Any) -> AnyStore:
+    """A store of each backend (closed by ``make_store`` after the test)."""
+    s: AnyStore = make_store(kdf=Kdf(n=2**10))
+    return s
 
 
 def recording_session(store: Any, info: StreamInfo = INFO, channels: tuple[str, ...] = CHANNELS) -> str:
@@ -64,7 +67,7 @@ def append_n(rec: SessionRecorder, rng: np.random.Generator, n: int, t0: float =
     return ts
 
 
-def test_frames_are_committed_in_time_and_close_stops_the_session(store: SqliteStore) -> None:
+def test_frames_are_committed_in_time_and_close_stops_the_session(store: AnyStore) -> None:
     sid = recording_session(store)
     commits: list[int] = []
     rec = SessionRecorder(store, sid, flush_every_s=0.05, on_commit=lambda s: commits.append(s.committed))
@@ -85,7 +88,7 @@ def test_frames_are_committed_in_time_and_close_stops_the_session(store: SqliteS
         rec.append(2.0, valid=True, reason=None, raw=np.zeros(3), filtered=np.zeros(3), R=np.zeros((2, 3, 3)))
 
 
-def test_a_full_batch_is_committed_early_and_batches_are_bounded(store: SqliteStore) -> None:
+def test_a_full_batch_is_committed_early_and_batches_are_bounded(store: AnyStore) -> None:
     sid = recording_session(store)
     commits: list[int] = []
     rec = SessionRecorder(store, sid, flush_every_s=30.0, max_batch=5,
@@ -102,7 +105,7 @@ def test_a_full_batch_is_committed_early_and_batches_are_bounded(store: SqliteSt
     assert store.read_series(sid).n == 12
 
 
-def test_values_round_trip_and_record_takes_pipeline_objects(store: SqliteStore) -> None:
+def test_values_round_trip_and_record_takes_pipeline_objects(store: AnyStore) -> None:
     sid = recording_session(store)
     rng = np.random.default_rng(2)
     with SessionRecorder(store, sid) as rec:
@@ -129,7 +132,7 @@ def test_values_round_trip_and_record_takes_pipeline_objects(store: SqliteStore)
     assert np.isnan(series.keypoints[1]).all() and series.root is None
 
 
-def test_a_recorder_needs_a_recording_session(store: SqliteStore) -> None:
+def test_a_recorder_needs_a_recording_session(store: AnyStore) -> None:
     sid = store.create_session(subject="P1", consent={}, provenance={}).id
     with pytest.raises(SessionStateError, match=r"expected recording .*start_session.*got created"):
         SessionRecorder(store, sid)
@@ -140,7 +143,7 @@ def test_a_recorder_needs_a_recording_session(store: SqliteStore) -> None:
 class FlakyStore:
     """A store whose first ``fail`` appends raise ``error``."""
 
-    def __init__(self, store: SqliteStore, fail: int, error: Exception) -> None:
+    def __init__(self, store: AnyStore, fail: int, error: Exception) -> None:
         self.store, self.fail, self.error = store, fail, error
 
     def append_frames(self, session_id: str, batch: FrameSeries) -> int:
@@ -153,7 +156,7 @@ class FlakyStore:
         return getattr(self.store, name)
 
 
-def test_transient_errors_are_retried_without_losing_frames(store: SqliteStore) -> None:
+def test_transient_errors_are_retried_without_losing_frames(store: AnyStore) -> None:
     sid = recording_session(store)
     flaky = FlakyStore(store, 2, StoreUnavailableError("database is locked"))
     rec = SessionRecorder(flaky, sid, flush_every_s=0.02)
@@ -164,7 +167,7 @@ def test_transient_errors_are_retried_without_losing_frames(store: SqliteStore) 
     assert store.read_series(sid).n == 20 and store.get_session(sid).state is SessionState.STOPPED
 
 
-def test_a_failed_recorder_raises_and_marks_the_session_interrupted(store: SqliteStore) -> None:
+def test_a_failed_recorder_raises_and_marks_the_session_interrupted(store: AnyStore) -> None:
     sid = recording_session(store)
     rec = SessionRecorder(FlakyStore(store, 1, OSError("disk on fire")), sid,
                           flush_every_s=0.02)
@@ -180,7 +183,7 @@ def test_a_failed_recorder_raises_and_marks_the_session_interrupted(store: Sqlit
     assert session.state is SessionState.INTERRUPTED and "disk on fire" in session.end_reason
 
 
-def test_an_exception_in_the_with_block_interrupts_the_session(store: SqliteStore) -> None:
+def test_an_exception_in_the_with_block_interrupts_the_session(store: AnyStore) -> None:
     sid = recording_session(store)
     with pytest.raises(RuntimeError), SessionRecorder(store, sid) as rec:
         append_n(rec, np.random.default_rng(5), 4)
@@ -190,7 +193,7 @@ def test_an_exception_in_the_with_block_interrupts_the_session(store: SqliteStor
     assert session.n_frames == 4
 
 
-def test_recover_interrupted_marks_only_recording_sessions(store: SqliteStore) -> None:
+def test_recover_interrupted_marks_only_recording_sessions(store: AnyStore) -> None:
     running = [recording_session(store) for _ in range(3)]
     created = store.create_session(subject="P2", consent={}, provenance={}).id
     stopped = recording_session(store)
@@ -203,7 +206,7 @@ def test_recover_interrupted_marks_only_recording_sessions(store: SqliteStore) -
     assert store.get_session(stopped).state is SessionState.STOPPED
 
 
-def _squat_session(store: SqliteStore, table: Table) -> tuple[str, StreamInfo]:
+def _squat_session(store: AnyStore, table: Table) -> tuple[str, StreamInfo]:
     rec = load_recording(SQUAT)
     info = StreamInfo(estimator="replay", skeleton="SOMA", table=table.id, segments=rec.segments,
                       rest=rec.rest)
@@ -215,7 +218,7 @@ def _squat_session(store: SqliteStore, table: Table) -> tuple[str, StreamInfo]:
     return sid, info
 
 
-def test_a_session_re_extracts_as_a_recording(store: SqliteStore, tmp_path: Path) -> None:
+def test_a_session_re_extracts_as_a_recording(store: AnyStore, tmp_path: Path) -> None:
     table = load_table("soma_gemx")
     squat = load_recording(SQUAT)
     sid, info = _squat_session(store, table)
@@ -243,14 +246,20 @@ def test_a_session_re_extracts_as_a_recording(store: SqliteStore, tmp_path: Path
 
 # -- the required crash test -------------------------------------------------------------------
 
-def _record_until_killed(data_dir: str, session_id: str, shared: Any) -> None:
+def _open(spec: tuple[str, str, str]) -> AnyStore:
+    """A store from ``(backend, location, data_dir)``, in a child process."""
+    kind, where, data_dir = spec
+    return SqliteStore(where) if kind == "sqlite" else PostgresStore(where, data_dir=data_dir)
+
+
+def _record_until_killed(spec: tuple[str, str, str], session_id: str, shared: Any) -> None:
     """Child process: a live 60 frames/s session, real monotonic time stamps, real extraction.
     ``shared``: [last appended t, last committed t, frames committed]."""
     table = load_table("soma_gemx")
     squat = load_recording(SQUAT)
     raw_ex = AngleExtractor(table, segments=squat.segments, rest=squat.rest, filter=FilterSpec(kind="none"))
     filt_ex = AngleExtractor(table, segments=squat.segments, rest=squat.rest)
-    store = SqliteStore(data_dir)
+    store = _open(spec)
 
     def committed(stats: Any) -> None:
         shared[1], shared[2] = stats.last_committed_t, stats.committed
@@ -268,13 +277,15 @@ def _record_until_killed(data_dir: str, session_id: str, shared: Any) -> None:
         time.sleep(max(0.0, next_t - time.monotonic()))
 
 
-def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path: Path) -> None:
+def test_sigkill_mid_session_loses_at_most_the_last_second(make_store: Any, tmp_path: Path) -> None:
     table = load_table("soma_gemx")
-    with SqliteStore(tmp_path) as store:
+    with make_store() as store:
         sid, _ = _squat_session(store, table)
+        spec = (("sqlite", str(store.data_dir), "") if isinstance(store, SqliteStore)
+                else ("postgres", store.conninfo, str(store.data_dir)))
     ctx = mp.get_context("spawn")
     shared = ctx.RawArray("d", [math.nan, math.nan, 0.0])  # no lock: the child dies holding nothing
-    child = ctx.Process(target=_record_until_killed, args=(str(tmp_path), sid, shared), daemon=True)
+    child = ctx.Process(target=_record_until_killed, args=(spec, sid, shared), daemon=True)
     child.start()
     try:
         wait_for(lambda: shared[2] > 0, 30, "the child's first commit")
@@ -289,7 +300,7 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(tmp_path: Path) -> No
     assert child.exitcode == -signal.SIGKILL
     appended_t, committed_t, committed_n = shared[0], shared[1], int(shared[2])
 
-    with SqliteStore(tmp_path) as store:  # the restarted server
+    with make_store() as store:  # the restarted server
         assert store.get_session(sid).state is SessionState.RECORDING
         assert recover_interrupted(store) == [sid]
         session = store.get_session(sid)
