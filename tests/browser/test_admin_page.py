@@ -2,11 +2,15 @@
 makes a clinician key (its secret shown once: gone after a reload), the key works against the
 API, is revoked there and answers 401 after; a patient link is listed and revoked; the audit log
 shows those actions; a non-admin key is refused in plain words; the page fits 1280x720 and a
-phone (390x844). Each failed before the page existed (issue 14, item 8).
+phone (390x844); it is served under the pages' policy with no inline script; ``/favicon.ico``
+answers (a redirect to the SVG every page links). Each failed before the page existed (issue 14,
+item 8).
 """
 
 from __future__ import annotations
 
+import re
+import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from typing import Any
 
@@ -63,6 +67,22 @@ def _create_key(page: Any, name: str, role: str = "clinician") -> str:
     page.wait_for_selector("[data-testid=new-key]:not([hidden])", timeout=TIMEOUT_MS)
     secret: str = page.input_value("[data-testid=new-key-secret]")
     return secret
+
+
+def test_the_admin_page_and_the_favicon_are_served(server: Server) -> None:
+    with httpx.Client(base_url=server.base, timeout=30) as http:
+        page = http.get("/admin")
+        assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+        assert "default-src 'self'" in page.headers["content-security-policy"]
+        assert not re.findall(r"<script(?![^>]*\bsrc=)[^>]*>", page.text), "an inline script"
+        assert 'href="/admin"' in http.get("/").text  # linked from the index
+        icon = http.get("/favicon.ico")
+        assert icon.status_code in (301, 302, 307, 308) and icon.headers["location"] == "/static/favicon.svg"
+        svg = http.get("/static/favicon.svg")
+        assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml")
+        assert ET.fromstring(svg.text).tag == "{http://www.w3.org/2000/svg}svg"
+        for path in ("/", "/admin"):
+            assert '<link rel="icon" href="/static/favicon.svg"' in http.get(path).text, path
 
 
 def test_an_admin_makes_a_clinician_key_shown_once_that_works_until_revoked(browser: Any,
