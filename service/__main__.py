@@ -206,8 +206,16 @@ def _first_key(store: object, settings: Settings) -> None:
     print(f"No API keys existed in {settings.data_dir}: created admin key {record.id}, written to\n"
           f"    {path}\n"
           f"(owner-only). Keep it somewhere safe and delete the file; make per-person keys on the admin\n"
-          f"page (http://{settings.host}:{settings.port}/admin, with that key) or with\n"
+          f"page ({_admin_url(settings)}, with that key) or with\n"
           f"    {keys_command(settings)}", flush=True)
+
+
+def _admin_url(settings: Settings) -> str:
+    """The admin page's address: under the public URL where one is set, else the bound one."""
+    if settings.public_url:
+        return settings.public_url.rstrip("/") + "/admin"
+    host = f"[{settings.host}]" if ":" in settings.host else settings.host
+    return f"http://{host}:{settings.port}/admin"
 
 
 def keys_command(settings: Settings, *, role: str = "clinician") -> str:
