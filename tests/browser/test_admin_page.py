@@ -161,6 +161,28 @@ def test_an_admin_lists_and_revokes_a_patient_link(browser: Any, server: Server)
         assert {"invite", "list_all_invites", "revoke_invite"} <= set(actions), actions
 
 
+def test_the_audit_log_is_read_page_by_page_newest_first(browser: Any, server: Server) -> None:
+    _, admin_key = _admin_key(server)
+    for n in range(40):
+        server.store.audit(actor="test", action=f"filler_{n:02d}")
+    with guarded_page(browser, "admin-audit") as (page, _):
+        _sign_in(page, server, admin_key)
+        _ready(page)
+        total = server.store.list_audit(limit=1).total  # the fillers and the page's own listings
+        assert total >= 42
+        first = _audit_actions(page)
+        assert len(first) == 25 and first.index("filler_39") < first.index("filler_38")  # newest first
+        assert page.inner_text("[data-testid=audit-count]") == f"Entries 1–25 of {total}, newest first."
+        assert page.is_disabled("[data-testid=audit-newer]")
+        page.click("[data-testid=audit-older]")
+        page.wait_for_selector("[data-testid=audit-count]:has-text('Entries 26–')", timeout=TIMEOUT_MS)
+        second = _audit_actions(page)
+        assert len(second) == total - 25 and not set(second) & set(first)
+        assert second[-1] == "filler_00" and page.is_disabled("[data-testid=audit-older]")
+        page.click("[data-testid=audit-newer]")
+        page.wait_for_selector("[data-testid=audit-count]:has-text('Entries 1–25')", timeout=TIMEOUT_MS)
+
+
 def test_a_non_admin_key_is_refused_in_plain_words(browser: Any, server: Server) -> None:
     clinician = server.store.create_api_key(name="Dr Lund", role=Role.CLINICIAN)[1]
     _, admin_key = _admin_key(server)
