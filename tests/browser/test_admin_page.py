@@ -23,6 +23,7 @@ from tests.browser.layout import layout_problems
 from tests.service.serving import CONSENT, bearer
 
 SQUAT = ROOT / "examples" / "squat_soma.npz"
+FIRST_KEY_NAME = "first admin (created at first start)"  # service/__main__.py's first key
 TIMEOUT_MS = 20_000  # a loaded 2-core machine: generous
 
 
@@ -32,8 +33,8 @@ def server(serve: Any) -> Iterator[Server]:
         yield srv
 
 
-def _admin_key(server: Server) -> tuple[str, str]:
-    record, key = server.store.create_api_key(name="IT desk", role=Role.ADMIN)
+def _admin_key(server: Server, name: str = "IT desk") -> tuple[str, str]:
+    record, key = server.store.create_api_key(name=name, role=Role.ADMIN)
     return record.id, key
 
 
@@ -162,7 +163,7 @@ def test_an_admin_lists_and_revokes_a_patient_link(browser: Any, server: Server)
 
 
 def test_the_audit_log_is_read_page_by_page_newest_first(browser: Any, server: Server) -> None:
-    _, admin_key = _admin_key(server)
+    _, admin_key = _admin_key(server, FIRST_KEY_NAME)
     for n in range(40):
         server.store.audit(actor="test", action=f"filler_{n:02d}")
     with guarded_page(browser, "admin-audit") as (page, _):
@@ -170,6 +171,7 @@ def test_the_audit_log_is_read_page_by_page_newest_first(browser: Any, server: S
         _ready(page)
         total = server.store.list_audit(limit=1).total  # the fillers and the page's own listings
         assert total >= 42
+        assert "first-admin-key.txt" in page.inner_text("[data-testid=first-key-note]")  # replace it
         first = _audit_actions(page)
         assert len(first) == 25 and first.index("filler_39") < first.index("filler_38")  # newest first
         assert page.inner_text("[data-testid=audit-count]") == f"Entries 1–25 of {total}, newest first."
@@ -199,6 +201,7 @@ def test_a_non_admin_key_is_refused_in_plain_words(browser: Any, server: Server)
         page.click("[data-testid=key-submit]")
         _ready(page)
         assert page.is_hidden("[data-testid=refused]") and page.is_visible("[data-testid=key-table]")
+        assert page.is_hidden("[data-testid=first-key-note]")  # a personal admin key
 
 
 @pytest.mark.parametrize("size", [(1280, 720), (390, 844)])

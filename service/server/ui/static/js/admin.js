@@ -105,6 +105,8 @@ async function loadKeys() {
   state.keys = await api.get("/api/keys");
   const mine = state.keys.find((k) => state.actor === `key:${k.id}`);
   if (mine) $("who").textContent = `Signed in: ${mine.name || mine.id} (admin)`;
+  // the name service/__main__.py gives the key it makes at the first start
+  $("first-key-note").hidden = !(mine && mine.name.startsWith("first admin (created at first start)"));
   renderKeys();
 }
 
