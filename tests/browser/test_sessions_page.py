@@ -22,8 +22,11 @@ from core.filters import FilterSpec
 from core.tables import load_table
 from service.store import Role, provenance_for
 from tests.browser.conftest import ROOT, Server, artifact, guarded_page, replay
+from tests.browser.layout import layout_problems
+from tests.browser.test_kiosk_report import poor_left_walk
 
 SQUAT = ROOT / "examples" / "squat_soma.npz"
+SIDE = {"right": "#ff9f43", "left": "#54a0ff", "central": "#e0e0e0"}  # sides.js, as /live and the kiosk
 WALK = ROOT / "examples" / "walk_soma.npz"
 READY = 20_000  # ms: a page has loaded what it shows
 
@@ -58,6 +61,17 @@ def query(page: Any) -> dict[str, list[str]]:
 
 def wait_ready(page: Any, view: str) -> None:
     page.wait_for_selector(f"body[data-view='{view}'][data-ready='{view}']", timeout=READY)
+
+
+def series_colours(page: Any, plot: str, *, skip_sd: bool = False) -> list[str]:
+    """The line colour of each data series of ``window.sessionsPage.plots[plot]`` (uPlot)."""
+    colours: list[str] = page.evaluate(
+        """([key, skipSd]) => { const p = window.sessionsPage.plots[key];
+             return p.series.slice(1).map((s, i) => [s, i + 1])
+               .filter(([s]) => !(skipSd && s.class === 'u-sd'))
+               .map(([s, i]) => typeof s.stroke === 'function' ? s.stroke(p, i) : s.stroke); }""",
+        [plot, skip_sd])
+    return colours
 
 
 def test_the_list_filters_pages_and_keeps_its_view_in_the_url(serve: Any, browser: Any) -> None:
@@ -194,14 +208,25 @@ def test_a_session_shows_its_summary_plots_its_angles_and_downloads(serve: Any, 
             page.screenshot(path=str(artifact("sessions-detail.png")))
             page.screenshot(path=str(artifact("sessions-detail-full.png")), full_page=True)
 
-            # the angle plot: a uPlot canvas with the knee and hip flexions, one point per CSV row
-            expect(page.locator("[data-testid='angle-plot'] canvas")).to_have_count(1)
+            # the angles: one uPlot per joint (knee, hip), one point per CSV row, on time from the
+            # session's start, colour = side as on /live and the kiosk
+            expect(page.locator("[data-testid='angle-plot'] canvas")).to_have_count(2)
             plotted = page.evaluate("window.sessionsPage.angles.plotted")
             assert sorted(plotted) == ["hip_flexion_l", "hip_flexion_r", "knee_angle_l", "knee_angle_r"]
-            lengths = page.evaluate("window.sessionsPage.plots.angles.data.map(d => d.length)")
-            assert lengths == [csv_rows] * 5 and csv_rows == 300
-            page.get_by_label("Elbow flexion (right)").check()  # ticking a channel adds a series
-            assert page.evaluate("window.sessionsPage.plots.angles.series.length") == 6
+            lengths = page.evaluate("window.sessionsPage.plots.angles_knee_angle.data.map(d => d.length)")
+            assert lengths == [csv_rows] * 3 and csv_rows == 300
+            assert page.evaluate("window.sessionsPage.angles.t[0]") == 0.0
+            assert series_colours(page, "angles_knee_angle") == [SIDE["right"], SIDE["left"]]
+            assert series_colours(page, "angles_hip_flexion") == [SIDE["right"], SIDE["left"]]
+            page.get_by_label("Elbow flexion (right)").check()  # ticking a channel adds its joint's plot
+            expect(page.locator("[data-testid='angle-plot'] canvas")).to_have_count(3)
+            assert series_colours(page, "angles_elbow_flex") == [SIDE["right"]]
+            page.get_by_label("Elbow flexion (left)").check()
+            assert series_colours(page, "angles_elbow_flex") == [SIDE["right"], SIDE["left"]]
+            # a zoom in one plot is followed by the others (one time axis)
+            page.evaluate("window.sessionsPage.plots.angles_knee_angle.setScale('x', {min: 2, max: 4})")
+            assert page.evaluate("[window.sessionsPage.plots.angles_hip_flexion.scales.x.min,"
+                                 " window.sessionsPage.plots.angles_hip_flexion.scales.x.max]") == [2, 4]
 
 
             # exports go through the key header: the file, never a key in a URL
@@ -212,6 +237,7 @@ def test_a_session_shows_its_summary_plots_its_angles_and_downloads(serve: Any, 
             text = Path(download.path()).read_text(encoding="utf-8")
             header = text.splitlines()[0].split(",")
             assert header[0] == "time" and "knee_angle_r" in header and "hip_flexion_l" in header
+            assert float(text.splitlines()[1].split(",")[0]) == 0.0  # from the session's start
             assert len(text.splitlines()) == csv_rows + 1
             expect(page.get_by_test_id("download-status")).to_have_text(f"Saved {session['id']}.csv.")
             with page.expect_download() as info:
@@ -268,6 +294,9 @@ def test_a_walk_shows_gait_and_a_recording_says_so_until_refreshed(serve: Any, b
             expect(warning).to_be_visible()
             expect(warning).to_contain_text("NOT VALIDATED")
             expect(warning).to_contain_text("geometric")
+            # said once per screen: the banner, not the provenance (nor any row) again
+            assert page.locator("body").inner_text().count("NOT VALIDATED") == 1
+            expect(page.get_by_test_id("prov-status")).to_contain_text("see the warning at the top")
             expect(page.get_by_test_id("state-banner")).to_contain_text("not started")
 
             page.goto(f"{server.base}/sessions?id={live['id']}")
@@ -282,7 +311,7 @@ def test_a_walk_shows_gait_and_a_recording_says_so_until_refreshed(serve: Any, b
             expect(banner).to_be_hidden(timeout=READY)
             expect(page.get_by_test_id("meta-state")).to_have_text("Finished")
             expect(page.get_by_test_id("page-status")).to_contain_text("now “Finished”")
-            expect(page.locator("[data-testid='angle-plot'] canvas")).to_have_count(1)
+            expect(page.locator("[data-testid='angle-plot'] canvas")).to_have_count(2)  # knee, hip
 
             page.goto(f"{server.base}/sessions?id={walk['id']}")
             wait_ready(page, "detail")
@@ -291,6 +320,10 @@ def test_a_walk_shows_gait_and_a_recording_says_so_until_refreshed(serve: Any, b
             expect(page.get_by_test_id("gait-cadence")).to_have_text(re.compile(r"^1[01]\d steps/min$"))
             # the synthetic walk's root is metric: 1.2 m/s over its gait cycles
             expect(page.get_by_test_id("gait-speed")).to_have_text(re.compile(r"^1\.[12]\d m/s"))
+            # both sides adequate: compared, and the cadence from both (no note)
+            expect(page.get_by_test_id("gait-symmetry")).to_contain_text("Left/right compared")
+            expect(page.get_by_test_id("gait-cadence-note")).to_be_hidden()
+            expect(page.get_by_test_id("gait-knee-si")).to_have_text(re.compile(r"^\d+\.\d % \(0 = symmetric\)$"))
             for joint in ("knee_angle", "hip_flexion"):
                 figure = page.get_by_test_id(f"waveform-{joint}")
                 expect(figure.locator("canvas")).to_have_count(1)
@@ -301,3 +334,124 @@ def test_a_walk_shows_gait_and_a_recording_says_so_until_refreshed(serve: Any, b
                                    ".map(s => s.dash || [])")
             assert dashes[1] == [] and dashes[4] == [12, 7]  # right mean solid, left mean dashed
             page.screenshot(path=str(artifact("sessions-gait.png")), full_page=True)
+
+
+_MARK = """([sel, i]) => {
+  for (const e of document.querySelectorAll('[data-fit-check]')) e.removeAttribute('data-fit-check');
+  const e = document.querySelectorAll(sel)[i];
+  e.setAttribute('data-fit-check', '');
+  e.scrollIntoView({block: 'center', inline: 'nearest'});
+}"""
+
+
+def fits(page: Any, selectors: list[str]) -> list[str]:
+    """``layout_problems`` of every element of each selector, each scrolled into view on its own
+    (a long page is never inside the viewport at once): visible, inside the viewport, not cut by
+    an ancestor's overflow."""
+    problems: list[str] = []
+    for sel in selectors:
+        n = page.locator(sel).count()
+        if not n:
+            problems.append(f"{sel}: no such element")
+        for i in range(n):
+            page.evaluate(_MARK, [sel, i])
+            problems += [f"{sel} [{i}]: {p}" for p in layout_problems(page, ["[data-fit-check]"])]
+    page.evaluate("window.scrollTo(0, 0)")
+    return problems
+
+
+_WIDTHS = """() => {
+  const de = document.documentElement;
+  const out = {page: [de.scrollWidth, de.clientWidth], narrow: [], tables: []};
+  for (const dl of document.querySelectorAll('#detail-view dl.facts')) {
+    if (!dl.offsetParent) continue;
+    const w = dl.getBoundingClientRect().width;
+    for (const dd of dl.querySelectorAll('dd')) {
+      const r = dd.getBoundingClientRect();
+      const text = dd.textContent.trim();
+      // letter by letter: a value box far narrower than its list, or a few letters a line
+      const lines = Math.round(r.height / parseFloat(getComputedStyle(dd).lineHeight));
+      if (r.width < Math.min(150, 0.4 * w) || (lines > 1 && text.length / lines < 10))
+        out.narrow.push(`${dl.id}: "${text.slice(0, 30)}" ${Math.round(r.width)} px, ${lines} lines`);
+    }
+  }
+  for (const t of document.querySelectorAll('#main table')) {
+    if (!t.offsetParent) continue;
+    const box = t.parentElement.getBoundingClientRect(), r = t.getBoundingClientRect();
+    if (r.right > box.right + 1 || r.right > de.clientWidth + 1)
+      out.tables.push(`${t.id}: ${Math.round(r.right)} > ${Math.round(box.right)}`);
+  }
+  return out;
+}"""
+
+
+def check_fit(page: Any, name: str, selectors: list[str]) -> None:
+    """Screenshots, then: no sideways page scroll, no value wrapped letter by letter, no table
+    wider than its box, and every listed element whole on the screen."""
+    page.evaluate("window.scrollTo(0, 0)")
+    page.screenshot(path=str(artifact(f"{name}.png")))
+    page.screenshot(path=str(artifact(f"{name}-full.png")), full_page=True)
+    widths = page.evaluate(_WIDTHS)
+    assert widths["page"][0] <= widths["page"][1], f"{name}: the page scrolls sideways: {widths['page']}"
+    assert not widths["narrow"], f"{name}: values wrapped letter by letter: {widths['narrow']}"
+    assert not widths["tables"], f"{name}: tables wider than their box: {widths['tables']}"
+    problems = fits(page, selectors)
+    assert not problems, f"{name}: " + "\n".join(problems)
+
+
+DETAIL_PARTS = ["[data-testid='detail-title']", "[data-testid='download-csv']",
+                "[data-testid='download-mot']", "#meta dd", "#provenance dd", "[data-testid='quality']",
+                "#channel-table tbody tr",
+                "[data-testid='angle-joint']", ".pick", "[data-testid='angle-legend']"]
+
+
+def test_the_session_page_fits_a_laptop_and_a_phone_in_one_visual_language(serve: Any, browser: Any) -> None:
+    """At 1280x720 and 390x844: nothing cut, no sideways scroll, facts not wrapped letter by
+    letter, tables as cards on the phone; colour = side in every plot; the gait section says why
+    there is no left/right comparison and where the cadence comes from."""
+    with serve(replay(SQUAT, speed=1.0), no_auth=False) as server:
+        key = clinician(server)
+        with api(server, key) as http:
+            walk = import_npz(http, poor_left_walk(), subject="P-hal", exercise="walking")
+            squat = import_npz(http, SQUAT, subject="P-ivy", exercise="squats")
+            summary = http.get(f"/api/sessions/{walk['id']}/summary").json()
+        gait = summary["gait"]
+        assert not gait["symmetry"]["assessed"] and gait["symmetry"]["side"] == "l", gait["symmetry"]
+        assert gait["cadence_sides"] == ["r"]
+        assert gait["cadence_message"].startswith("from the right side only")
+        for width, height in ((1280, 720), (390, 844)):
+            size = f"{width}x{height}"
+            with guarded_page(browser, f"sessions-fit-{size}", viewport=(width, height)) as (page, guard):
+                page.goto(f"{server.base}/sessions?id={walk['id']}")
+                sign_in(page, key)
+                wait_ready(page, "detail")
+                expect(page.get_by_test_id("gait")).to_be_visible()
+                note = page.get_by_test_id("gait-symmetry")
+                expect(note).to_have_text(f"No left/right comparison: {gait['symmetry']['message']}.")
+                expect(page.get_by_test_id("gait-cadence-note")).to_have_text(
+                    f"Cadence, stride time and stride length come {gait['cadence_message']}.")
+                cadence = float(page.get_by_test_id("gait-cadence").inner_text().split()[0])
+                assert abs(cadence - 110.0) <= 5.5, cadence  # the walk's 110, not the pooled sides' less
+                expect(page.get_by_test_id("gait-knee-si")).to_have_text("not assessed (see below)")
+                # colour = side: right orange, left blue, in the waveforms and the angles over time
+                assert series_colours(page, "waveform_knee_angle", skip_sd=True)[0] == SIDE["right"]
+                assert series_colours(page, "angles_knee_angle") == [SIDE["right"], SIDE["left"]]
+                assert page.evaluate("window.sessionsPage.angles.t[0]") == 0.0
+                assert page.locator("body").inner_text().count("NOT VALIDATED") == 0  # a published table
+                check_fit(page, f"sessions-walk-{size}",
+                          [*DETAIL_PARTS, "#gait-facts dd", "#gait-sides tbody tr",
+                           "[data-testid='gait-symmetry']", "figure.waveform"])
+
+                page.goto(f"{server.base}/sessions?id={squat['id']}")
+                wait_ready(page, "detail")
+                expect(page.get_by_test_id("rep-row")).to_have_count(3)
+                check_fit(page, f"sessions-squat-{size}",
+                          [*DETAIL_PARTS, "#rep-facts dd", "#rep-table tbody tr"])
+
+                page.get_by_test_id("back-to-list").click()
+                wait_ready(page, "list")
+                expect(page.get_by_test_id("session-row")).to_have_count(2)
+                check_fit(page, f"sessions-list-{size}",
+                          ["[data-testid='session-row']", "[data-testid='apply-filters']",
+                           "[data-testid='filter-subject']"])
+                assert not [c for c in guard.console if c.startswith("pageerror")], guard.console

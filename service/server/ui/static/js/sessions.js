@@ -7,12 +7,17 @@
 //   one session. Links are real links; history.pushState keeps the page from reloading.
 // - Every request carries the user's key in a header (api.js); downloads too (api.download),
 //   so a key never appears in a URL. A 401 asks for a key again and retries once.
-// - State is written in words; colour and line style only repeat it.
+// - State is written in words; colour and line style only repeat it. Colour means side (right
+//   orange, left blue, central grey; sides.js), as on /live and the kiosk; the angles over time
+//   are one plot per joint, so a joint never needs a colour of its own.
+// - Times (plots, tables, exports) are seconds from the session's first frame, as the API gives.
+// - NOT VALIDATED is said once per screen (the banner at the top), not on every row.
 // - `window.sessionsPage` = {items, total, session, summary, angles, plots, keyFigures} for tests.
 
 import uPlot from "/vendor/uplot/uPlot.esm.js";
 import { Api, ApiError, forgetKey, signIn } from "./api.js";
 import { fmt, jointOf, sideOf, trustOf } from "./channels.js";
+import { SIDE_COLOURS, SIDE_DASH, SIDE_LEGEND, SIDE_RGB, sideKey, sideLook } from "./sides.js";
 
 const READERS = new Set(["clinician", "admin"]);
 const CLINICAL_STATUSES = new Set(["published", "validated"]);
@@ -22,11 +27,9 @@ const LIMITS = [10, 20, 50, 100];
 const DEFAULT_LIMIT = 20;
 const DEFAULT_PLOTTED = /^(knee_angle|hip_flexion)_(r|l)$/;
 const SIDE_WORDS = { right: "right", left: "left" };
-const COLOURS = { fg: "#f4f6f8", line: "#3a4350", muted: "#b8c0cc", r: "#ff9f43", l: "#54a0ff" };
-// one hue per joint (the angle plot); side is the line style
-const JOINT_HUES = ["#ff9f43", "#48dbfb", "#5be37d", "#ff7eb6", "#ffe14d", "#b197fc", "#ff6b6b", "#63e6be", "#f8f9fa"];
-const DASH = { right: [], left: [12, 7], central: [3, 5] };
-const DASH_WORDS = { right: "solid line", left: "dashed line", central: "dotted line" };
+const COLOURS = { fg: "#f4f6f8", line: "#3a4350", muted: "#b8c0cc" };
+const TIME_LABEL = "Time since start (s)"; // short enough for a phone's plot; the legend says which start
+const NARROW = window.matchMedia("(max-width: 760px)"); // sessions.css's phone layout
 
 const $ = (id) => document.getElementById(id);
 const api = new Api();
@@ -367,6 +370,7 @@ function renderRows(view) {
     return tr;
   });
   $("session-rows").replaceChildren(...rows);
+  labelCells($("session-table"));
   const exercises = new Set(page.items.map((s) => s.exercise).filter(Boolean));
   $("exercise-options").replaceChildren(...[...exercises].sort().map((e) => el("option", { value: e })));
 }
@@ -435,6 +439,7 @@ $("refresh").addEventListener("click", async () => {
 });
 
 $("show-informational").addEventListener("change", () => { if (page.summary) renderChannels(page.session, page.summary); });
+if (NARROW.matches) $("show-informational").checked = false; // a phone: the primary channels first
 $("series").addEventListener("change", () => { if (page.session && page.session.n_frames > 0) loadAngles(page.session, generation); });
 $("download-csv").addEventListener("click", () => download("csv"));
 $("download-mot").addEventListener("click", () => download("mot"));
@@ -611,8 +616,9 @@ function renderProvenance(s) {
   const table = tableOf(s);
   const est = p.estimator || {};
   const sw = p.software || {};
+  // NOT VALIDATED is said once, by the banner at the top of the session
   const status = el("span", {}, table.status || "unknown",
-    isValidated(table) ? " (validated for its clinical channels)" : el("strong", { class: "not-validated-word", text: " — NOT VALIDATED" }));
+    isValidated(table) ? " (validated for its clinical channels)" : " (not for clinical use: see the warning at the top)");
   facts($("provenance"), [
     ["Calibration table", `${table.id}${table.version ? ` version ${table.version}` : ""}`, "prov-table"],
     ["Table status", status, "prov-status"],
@@ -695,6 +701,7 @@ function renderRepetitions(summary) {
     el("td", { class: "num", text: fmt(e.rom_deg, 1) })));
   $("rep-table").hidden = rows.length === 0;
   $("rep-table").tBodies[0].replaceChildren(...rows);
+  labelCells($("rep-table"));
   box.hidden = false;
 }
 
@@ -704,14 +711,17 @@ function renderGait(summary) {
   const g = summary.gait;
   const box = $("gait");
   if (!g) { box.hidden = true; return; }
+  const sym = g.symmetry || null;
+  const assessed = !sym || sym.assessed; // a summary from before the check: its indices decide
+  const symmetryValue = (v) => (assessed ? orNotMeasured(v, `${fmt(v, 1)} % (0 = symmetric)`) : "not assessed (see below)");
   facts($("gait-facts"), [
     ["Cadence", orNotMeasured(g.cadence_steps_per_min, `${fmt(g.cadence_steps_per_min, 0)} steps/min`), "gait-cadence"],
     ["Steps", g.steps, "gait-steps"],
     ["Stride time", orNotMeasured(g.stride_time_s, `${fmt(g.stride_time_s, 2)} s`)],
     ["Walking speed", orNotMeasured(g.walking_speed_m_s, `${fmt(g.walking_speed_m_s, 2)} m/s`), "gait-speed"],
     ["Stride length", orNotMeasured(g.stride_length_m, `${fmt(g.stride_length_m, 2)} m`)],
-    ["Knee ROM symmetry", orNotMeasured(g.knee_rom_symmetry_pct, `${fmt(g.knee_rom_symmetry_pct, 1)} % (0 = symmetric)`), "gait-knee-si"],
-    ["Hip ROM symmetry", orNotMeasured(g.hip_rom_symmetry_pct, `${fmt(g.hip_rom_symmetry_pct, 1)} % (0 = symmetric)`)],
+    ["Knee ROM symmetry", symmetryValue(g.knee_rom_symmetry_pct), "gait-knee-si"],
+    ["Hip ROM symmetry", symmetryValue(g.hip_rom_symmetry_pct), "gait-hip-si"],
     ["Left-right phase", orNotMeasured(g.left_right_phase, `${fmt(g.left_right_phase, 2)} (0.50 = alternating)`)],
   ]);
   const rows = [["Right", g.right], ["Left", g.left]].filter(([, side]) => side).map(([name, side]) => el("tr", {},
@@ -723,8 +733,43 @@ function renderGait(summary) {
     el("td", { class: "num", text: fmt(side.knee_rom_deg, 1) }),
     el("td", { class: "num", text: fmt(side.hip_rom_deg, 1) })));
   $("gait-sides").tBodies[0].replaceChildren(...rows);
+  labelCells($("gait-sides"));
+  renderGaitNotes(g);
   box.hidden = false;
   renderWaveforms(g);
+}
+
+/** The symmetry verdict and where the cadence comes from, in words (core.analysis.gait). */
+function renderGaitNotes(g) {
+  const sym = g.symmetry;
+  const note = $("gait-symmetry");
+  if (!sym) {
+    note.textContent = "";
+  } else if (sym.assessed) {
+    note.textContent = `Left/right compared: both sides have at least ${sym.min_cycles} usable cycles ` +
+      `(right ${sym.cycles_right}, left ${sym.cycles_left}) and stride times that agree.`;
+  } else {
+    note.replaceChildren(el("strong", { text: "No left/right comparison: " }), `${sym.message}.`);
+  }
+  note.dataset.assessed = sym ? String(sym.assessed) : "";
+  note.hidden = !sym;
+  const cadence = $("gait-cadence-note");
+  cadence.textContent = g.cadence_message ? `Cadence, stride time and stride length come ${g.cadence_message}.` : "";
+  cadence.hidden = !g.cadence_message;
+}
+
+/** A channel's trust in words; an unvalidated table's channels are not badged one by one (the
+ * banner at the top says NOT VALIDATED once for all of them). */
+function trustCell(trust) {
+  if (trust.cls === "info") return el("span", { class: "badge info", text: trust.text });
+  if (trust.cls === "unvalidated") return el("span", { class: "muted", text: "primary (see the warning)" });
+  return el("span", { class: "muted", text: "clinical" });
+}
+
+/** Each body cell names its column (`data-label`), for the stacked layout of narrow screens. */
+function labelCells(table) {
+  const heads = [...table.tHead.rows[0].cells].map((c) => c.textContent.trim());
+  for (const row of table.tBodies[0].rows) [...row.cells].forEach((cell, i) => { cell.dataset.label = heads[i] || ""; });
 }
 
 function renderChannels(s, summary) {
@@ -742,9 +787,12 @@ function renderChannels(s, summary) {
       el("td", { class: "num", text: fmt(c.mean_deg, 1) }),
       el("td", { class: "num", text: fmt(c.sd_deg, 1) }),
       el("td", { class: "num", text: String(c.n_valid) }),
-      el("td", {}, trust.text ? el("span", { class: `badge ${trust.cls}`, text: trust.text }) : el("span", { class: "muted", text: "clinical" })));
+      el("td", {}, trustCell(trust)));
   });
   $("channel-table").tBodies[0].replaceChildren(...rows);
+  labelCells($("channel-table"));
+  $("channels-trust-note").textContent = isValidated(tableOf(s)) ? ""
+    : " Its primary channels are only as good as their calibration table: see the warning at the top.";
 }
 
 // -- plots --------------------------------------------------------------------------------
@@ -768,21 +816,39 @@ function axes(xLabel, yLabel) {
 }
 
 function plotWidth(node) {
-  return Math.max(320, Math.floor(node.getBoundingClientRect().width || node.parentElement.clientWidth || 600));
+  return Math.max(200, Math.floor(node.getBoundingClientRect().width || node.parentElement.clientWidth || 600));
 }
 
 const markerDash = (u, i) => (u.series[i].dash && u.series[i].dash.length ? "dashed" : "solid");
 
-function makePlot(key, node, { series, data, bands, height, xLabel, yLabel, xValue, describe }) {
+/** Plots of one `sync` group share their time range: a zoom in one is applied to the others. */
+function followZoom(u, scaleKey, sync) {
+  if (scaleKey !== "x" || sync.busy) return;
+  const { min, max } = u.scales.x;
+  if (!Number.isFinite(min) || !Number.isFinite(max)) return;
+  sync.busy = true;
+  try {
+    for (const p of Object.values(page.plots)) {
+      if (p !== u && p.syncKey === sync.key && (p.scales.x.min !== min || p.scales.x.max !== max)) p.setScale("x", { min, max });
+    }
+  } finally {
+    sync.busy = false;
+  }
+}
+
+function makePlot(key, node, { series, data, bands, height, xLabel, xName = xLabel, yLabel, xValue, describe, sync = null }) {
   destroyPlot(key);
   node.replaceChildren();
   const opts = {
-    width: plotWidth(node), height, series: [{ label: xLabel, value: xValue }, ...series], bands,
+    width: plotWidth(node), height, series: [{ label: xName, value: xValue }, ...series], bands,
     axes: axes(xLabel, yLabel), scales: { x: { time: false } },
-    legend: { markers: { width: 3, dash: markerDash } },
-    cursor: { drag: { x: true, y: false } },
+    // a phone has no hover: the legend names the lines, without a column of values
+    legend: { live: !NARROW.matches, markers: { width: 3, dash: markerDash } },
+    cursor: { drag: { x: true, y: false }, ...(sync ? { sync: { key: sync.key } } : {}) },
+    hooks: sync ? { setScale: [(u, scaleKey) => followZoom(u, scaleKey, sync)] } : {},
   };
   const plot = new uPlot(opts, data, node);
+  plot.syncKey = sync ? sync.key : null;
   plot.ctx.canvas.setAttribute("role", "img");
   plot.ctx.canvas.setAttribute("aria-label", describe || `${yLabel} against ${xLabel}`);
   // follow the width of its box (the window, the grid of waveforms); the box never takes
@@ -809,10 +875,10 @@ function renderWaveforms(g) {
   box.replaceChildren();
   const pending = [];
   for (const [joint, title] of [["knee_angle", "Knee flexion"], ["hip_flexion", "Hip flexion"]]) {
-    const sides = [["right", g.right, COLOURS.r, "orange", "255,159,67"], ["left", g.left, COLOURS.l, "blue", "84,160,255"]]
-      .map(([side, data, colour, colourWord, rgb]) => {
+    const sides = [["right", g.right], ["left", g.left]]
+      .map(([side, data]) => {
         const w = data && data.waveforms && data.waveforms[`${joint}_${side[0]}`];
-        return w && w.mean && w.mean.length ? { side, w, colour, colourWord, rgb } : null;
+        return w && w.mean && w.mean.length ? { side, w } : null;
       }).filter(Boolean);
     if (!sides.length) continue;
     const n = sides[0].w.mean.length;
@@ -821,18 +887,20 @@ function renderWaveforms(g) {
     const data = [x];
     const bands = [];
     const words = [];
-    for (const { side, w, colour, colourWord, rgb } of sides) {
-      const dash = side === "right" ? [] : [12, 7];
+    for (const { side, w } of sides) {
+      const colour = SIDE_COLOURS[side];
+      const rgb = SIDE_RGB[side];
+      const dash = SIDE_DASH[side];
       const hi = w.mean.map((m, i) => (m === null || w.sd[i] === null ? null : m + w.sd[i]));
       const lo = w.mean.map((m, i) => (m === null || w.sd[i] === null ? null : m - w.sd[i]));
       const base = data.length;
       const Side = side === "right" ? "Right" : "Left";
-      series.push({ label: `${Side} mean (${colourWord} ${DASH_WORDS[side]})`, stroke: colour, width: 3, dash, value: degValue },
+      series.push({ label: `${Side} mean (${sideLook(side)})`, stroke: colour, width: 3, dash, value: degValue },
         { label: `${Side} +1 SD`, class: "u-sd", stroke: `rgba(${rgb},0.7)`, width: 1, dash, value: degValue },
         { label: `${Side} −1 SD`, class: "u-sd", stroke: `rgba(${rgb},0.7)`, width: 1, dash, value: degValue });
       data.push(w.mean, hi, lo);
       bands.push({ series: [base + 1, base + 2], fill: `rgba(${rgb},0.16)` });
-      words.push(`${Side}: ${colourWord} ${DASH_WORDS[side]}, mean of ${w.cycles} cycle${w.cycles === 1 ? "" : "s"}, shaded band ±1 SD.`);
+      words.push(`${Side}: ${sideLook(side)}, mean of ${w.cycles} cycle${w.cycles === 1 ? "" : "s"}, shaded band ±1 SD.`);
     }
     const fig = el("figure", { class: "waveform", "data-testid": `waveform-${joint}` },
       el("figcaption", { text: `${title} over the gait cycle (degrees)` }));
@@ -840,7 +908,7 @@ function renderWaveforms(g) {
     fig.append(plotNode, el("p", { class: "muted plot-words", "data-testid": `waveform-words-${joint}`,
       text: `${words.join(" ")} 0 % and 100 % are one contact (the knee's extension minimum after swing) and the next.` }));
     box.append(fig);
-    pending.push(() => makePlot(`waveform_${joint}`, plotNode, { series, data, bands, height: 300, xLabel: "Gait cycle (%)",
+    pending.push(() => makePlot(`waveform_${joint}`, plotNode, { series, data, bands, height: 300, xLabel: "Gait cycle (%)", xName: "Cycle",
       yLabel: `${title} (°)`, xValue: (u, v) => (v === null || v === undefined ? "—" : `${Math.round(v)} %`),
       describe: `${title} over the gait cycle. ${words.join(" ")}` }));
   }
@@ -884,20 +952,12 @@ async function loadAngles(s, gen, keep = null, labelsReady = Promise.resolve()) 
   const hasData = parsed.columns.map((col) => col.some((v) => v !== null));
   let plotted = parsed.names.filter((n, i) => hasData[i] && (previous ? previous.has(n) : DEFAULT_PLOTTED.test(n)));
   if (!plotted.length && !previous) plotted = parsed.names.filter((n, i) => hasData[i]).slice(0, 2);
-  page.angles = { ...parsed, series, plotted, hues: page.angles && page.angles.id === s.id ? page.angles.hues : new Map(), id: s.id };
+  page.angles = { ...parsed, series, plotted, id: s.id };
   renderPicks(parsed, hasData);
   drawAngles();
   const t = parsed.t;
   $("angles-status").textContent = `${parsed.rows} frames over ${duration(t.length ? t[t.length - 1] - t[0] : NaN)}, ` +
     `${series === "raw" ? "raw angles" : "live-filtered angles"}` + (s.state === "recording" ? " (so far; the session is still recording)." : ".");
-}
-
-/** A joint keeps its colour while the session is shown: hues go to joints in the order plotted. */
-function jointHue(name) {
-  const hues = page.angles.hues;
-  const joint = jointOf(name);
-  if (!hues.has(joint)) hues.set(joint, JOINT_HUES[hues.size % JOINT_HUES.length]);
-  return hues.get(joint);
 }
 
 /** One line per joint ("Knee flexion  [x] right  [x] left"); each box is named in full. */
@@ -938,25 +998,54 @@ function setPicks(test) {
   drawAngles();
 }
 
+/** The plotted channels by joint, in the CSV's order: [[joint, [name, ...]], ...]. */
+function plottedJoints(a) {
+  const groups = new Map();
+  for (const name of a.names) {
+    if (!a.plotted.includes(name)) continue;
+    const joint = jointOf(name);
+    if (!groups.has(joint)) groups.set(joint, []);
+    groups.get(joint).push(name);
+  }
+  return [...groups.entries()];
+}
+
+function destroyAnglePlots() {
+  for (const key of Object.keys(page.plots)) if (key.startsWith("angles_")) destroyPlot(key);
+}
+
+/** One plot per joint (colour = side, as everywhere), sharing the time axis: zoom and cursor
+ * follow across them. */
 function drawAngles() {
   const a = page.angles;
   const node = $("angle-plot");
-  destroyPlot("angles");
+  destroyAnglePlots();
+  node.replaceChildren();
   if (!a.plotted.length) {
-    node.replaceChildren(el("p", { class: "muted", text: "No channel is selected. Tick one above to plot it." }));
+    node.append(el("p", { class: "muted", text: "No channel is selected. Tick one above to plot it." }));
     $("angle-legend").textContent = "";
     return;
   }
-  const series = a.plotted.map((name) => {
-    const side = sideOf(name) || "central";
-    return { label: `${labelOf(name)}, ${DASH_WORDS[side]}`, stroke: jointHue(name), width: 2, dash: DASH[side], value: degValue };
-  });
-  const data = [a.t, ...a.plotted.map((n) => a.columns[a.names.indexOf(n)])];
-  makePlot("angles", node, { series, data, height: anglePlotHeight(), xLabel: "Time (s)", yLabel: "Angle (°)",
-    xValue: (u, v) => (v === null || v === undefined ? "—" : `${v.toFixed(2)} s`),
-    describe: `Angles over time: ${series.map((x) => x.label).join("; ")}` });
-  $("angle-legend").textContent = "Colour = joint; solid line = right side, dashed = left, dotted = central. " +
-    "Gaps are frames where the angle is undefined. Drag across the plot to zoom in; double-click to zoom out.";
+  const joints = plottedJoints(a);
+  const height = joints.length === 1 ? anglePlotHeight() : Math.round(Math.min(300, Math.max(200, window.innerHeight * 0.32)));
+  const sync = { key: `angles-${a.id}`, busy: false };
+  for (const [joint, names] of joints) {
+    const title = labelOf(names[0]).replace(/ \((right|left)\)$/, "");
+    const series = names.map((name) => {
+      const side = sideKey(name);
+      const Side = side[0].toUpperCase() + side.slice(1);
+      return { label: `${Side} (${sideLook(side)})`, stroke: SIDE_COLOURS[side], width: 2, dash: SIDE_DASH[side], value: degValue };
+    });
+    const plotNode = el("div", { class: "plot" });
+    node.append(el("figure", { class: "angle-joint", "data-testid": "angle-joint", "data-joint": joint },
+      el("figcaption", { text: `${title} (degrees)` }), plotNode));
+    const data = [a.t, ...names.map((n) => a.columns[a.names.indexOf(n)])];
+    makePlot(`angles_${joint}`, plotNode, { series, data, height, xLabel: TIME_LABEL, xName: "Time", yLabel: `${title} (°)`,
+      xValue: (u, v) => (v === null || v === undefined ? "—" : `${v.toFixed(2)} s`), sync,
+      describe: `${title} over time from the session's start: ${series.map((x) => x.label).join("; ")}` });
+  }
+  $("angle-legend").textContent = `${SIDE_LEGEND} One plot per joint; time in seconds since the session's start (its first frame). ` +
+    "Gaps are frames where the angle is undefined. Drag across a plot to zoom in (all plots follow); double-click to zoom out.";
 }
 
 // -- start --------------------------------------------------------------------------------
