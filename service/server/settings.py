@@ -48,6 +48,7 @@ class Settings:
     instance: str = "default"  # names the shared-memory ring
     preview: bool = False  # the server camera's image and 2D keypoints to the pages (opt-in)
     log_level: str = "info"
+    clinic_name: str | None = None  # printed at the top of the kiosk's report
     extra: Mapping[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -74,6 +75,7 @@ class Settings:
             raise SettingsError("source: 'push' is not a source of the service's own stream; a browser "
                                 "camera connects to /ws/camera and gets a worker of its own "
                                 "(--max-camera-streams)")
+        object.__setattr__(self, "clinic_name", _clinic_name(self.clinic_name))
         self.filter_spec()  # validates filter and cutoff
 
     def filter_spec(self) -> FilterSpec:
@@ -129,6 +131,22 @@ def _origin(name: str, url: str) -> str:
     return f"{parts.scheme}://{host}" + (f":{port}" if port is not None and port != default else "")
 
 
+#: The longest clinic name a report heading holds on one line.
+MAX_CLINIC_NAME = 120
+
+
+def _clinic_name(name: str | None) -> str | None:
+    """The clinic's name as printed (outer spaces removed; empty is none), or a SettingsError."""
+    if name is None or not name.strip():
+        return None
+    text = " ".join(name.split())
+    if len(text) > MAX_CLINIC_NAME:
+        raise SettingsError(f"clinic_name: expected at most {MAX_CLINIC_NAME} characters, got {len(text)}")
+    if any(not c.isprintable() for c in text):
+        raise SettingsError("clinic_name: expected printable text (no control characters)")
+    return text
+
+
 def _host_of(origin: str) -> str:
     """The Host header name of an origin made by ``_origin`` (IPv6 stays in brackets)."""
     netloc = origin.split("://", 1)[1]
@@ -148,6 +166,7 @@ _FIELDS: dict[str, type] = {
     "host": str, "port": int, "source": str, "estimator": str, "table": str, "filter": str,
     "cutoff_hz": float, "data_dir": Path, "no_auth": bool, "allowed_origins": tuple, "public_url": str,
     "max_camera_streams": int, "max_camera_pixels": int, "instance": str, "log_level": str, "preview": bool,
+    "clinic_name": str,
 }
 
 
@@ -176,6 +195,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preview", action="store_true", default=None,
                    help="send a preview of the server's own camera (MJPEG) and its 2D keypoints to "
                         "clinician/admin pages; off by default: no video leaves the worker")
+    p.add_argument("--clinic-name", help="the clinic's name, printed at the top of the kiosk's report")
 
 
 def settings_from(args: argparse.Namespace | None = None, env: Mapping[str, str] | None = None) -> Settings:

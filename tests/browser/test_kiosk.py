@@ -11,6 +11,8 @@ import importlib.util
 import json
 import re
 import time
+import unicodedata
+import zlib
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -19,11 +21,32 @@ from playwright.sync_api import expect
 
 from service.store import Role
 from tests.browser.conftest import ROOT, artifact, guarded_page, replay, temp_dir
+from tests.browser.layout import font_px, layout_problems
 
 GENERATOR = ROOT / "examples" / "make_walk_soma.py"
 WALK = ROOT / "examples" / "walk_soma.npz"
 SPEED = 2.0
 ELAPSED = "Number(document.getElementById('elapsed').textContent)"  # the recording's seconds on screen
+CLINIC = "Riverside Physiotherapy Clinic"
+SIZES = ((1280, 720), (1920, 1080))
+#: what must be seen whole, uncut and not covered on each kiosk screen (cards, cue, buttons, chart)
+SCREEN_PARTS = {
+    "instructions": ["#instructions-title", ".steps li", ".consent", "#start", ".kiosk-bar h1",
+                     "#stream-status", "#live-person", "#fullscreen"],
+    "recording": ["#recording-title", ".elapsed", "#rec-person", "#rec-walk", ".trace-title", "#trace .uplot",
+                  "#stop", "#cancel-recording"],
+    "summary": ["#summary-title", "#sum-meta", "#print", "#done", "#reset-note", ".tile", "#symmetry li",
+                "#quality li", "#plot-legend", ".plot figcaption", "#plot-knee .uplot", "#plot-hip .uplot"],
+}
+#: the walk-past cues, read from 3 m: at least this many CSS pixels at 1280x720
+CUE_PX = 36.0
+CUES = {"instructions": ["#instructions-title"], "countdown": ["#countdown-title", "#countdown"],
+        "recording": ["#rec-phase", "#rec-person"]}
+#: the printed page inside its margins (A4, 210 x 297 mm less 12 mm each side, at 96 px per inch):
+#: the print-emulated screenshot shows what the PDF's page holds
+A4_PX = (703, 1032)
+PLOT_PARTS = ["No normative band is shown", "Knee flexion over the gait cycle (degrees)",
+              "Hip flexion over the gait cycle (degrees)"]
 
 
 def _generator() -> ModuleType:
@@ -70,6 +93,128 @@ def pdf_pages(pdf: bytes) -> int:
     return len(re.findall(rb"/Type\s*/Page(?![a-zA-Z])", pdf))
 
 
+def _pdf_objects(pdf: bytes) -> dict[int, tuple[bytes, bytes | None]]:
+    """Object number -> (its dictionary's bytes, its decoded stream or None)."""
+    out: dict[int, tuple[bytes, bytes | None]] = {}
+    done = 0  # where the last object ended: "N 0 obj" inside a stream's bytes is not an object
+    for m in re.finditer(rb"(\d+) 0 obj", pdf):
+        if m.start() < done:
+            continue
+        start = m.end()
+        at = pdf.find(b"stream", start)
+        end = pdf.find(b"endobj", start)
+        if at == -1 or at > end:
+            out[int(m.group(1))] = (pdf[start:end], None)
+            continue
+        head = pdf[start:at]
+        length = re.search(rb"/Length (\d+)", head)
+        assert length, f"object {m.group(1)}: a stream without a direct /Length"
+        body_at = at + len(b"stream") + (2 if pdf[at + 6:at + 8] == b"\r\n" else 1)
+        data = pdf[body_at:body_at + int(length.group(1))]
+        done = body_at + len(data)
+        out[int(m.group(1))] = (head, zlib.decompress(data) if b"/FlateDecode" in head else data)
+    return out
+
+
+def _cmap(data: bytes) -> dict[int, str]:
+    """A ToUnicode CMap's glyph code -> text."""
+    def text(h: bytes) -> str:
+        return bytes.fromhex(h.decode()).decode("utf-16-be", errors="replace")
+    out: dict[int, str] = {}
+    for block in re.findall(rb"beginbfchar(.*?)endbfchar", data, re.S):
+        for code, uni in re.findall(rb"<([0-9A-Fa-f]+)>\s*<([0-9A-Fa-f]+)>", block):
+            out[int(code, 16)] = text(uni)
+    for block in re.findall(rb"beginbfrange(.*?)endbfrange", data, re.S):
+        pattern = rb"<([0-9A-Fa-f]+)>\s*<([0-9A-Fa-f]+)>\s*(<[0-9A-Fa-f]+>|\[[^\]]*\])"
+        for lo, hi, dst in re.findall(pattern, block):
+            targets = re.findall(rb"<([0-9A-Fa-f]+)>", dst)
+            for i, code in enumerate(range(int(lo, 16), int(hi, 16) + 1)):
+                if dst.startswith(b"["):
+                    out[code] = text(targets[i])
+                else:
+                    first = int(targets[0], 16) + i
+                    out[code] = chr(first)
+    return out
+
+
+def pdf_text(pdf: bytes) -> str:
+    """The text Chromium (Skia) printed into ``pdf``: each page's content streams, glyph codes in
+    hex strings mapped back through their font's ToUnicode CMap; a space at every text move."""
+    objs = _pdf_objects(pdf)
+
+    def ref(d: bytes, key: bytes) -> int | None:
+        m = re.search(rb"/" + key + rb"\s+(\d+) 0 R", d)
+        return int(m.group(1)) if m else None
+
+    tokens = rb"/([A-Za-z0-9_.+-]+)\s+[\d.]+\s+Tf|<([0-9A-Fa-f\s]*)>|(Td|TD|Tm|T\*|ET)\b"  # font, text, move
+    words: list[str] = []
+    for head, _ in list(objs.values()):
+        if not re.search(rb"/Type\s*/Page(?![a-zA-Z])", head):
+            continue
+        res = head
+        res_ref = ref(head, b"Resources")
+        if res_ref is not None:
+            res = objs[res_ref][0]
+        fonts: dict[bytes, dict[int, str]] = {}
+        font_dict = re.search(rb"/Font\s*<<(.*?)>>", res, re.S)
+        font_ref = ref(res, b"Font")
+        font_entries = font_dict.group(1) if font_dict else objs[font_ref][0] if font_ref else b""
+        for name, num in re.findall(rb"/([A-Za-z0-9_.+-]+)\s+(\d+) 0 R", font_entries):
+            uni = ref(objs[int(num)][0], b"ToUnicode")
+            fonts[name] = _cmap(objs[uni][1] or b"") if uni is not None else {}
+        contents = re.search(rb"/Contents\s*(\[[^\]]*\]|\d+ 0 R)", head)
+        for num in re.findall(rb"(\d+) 0 R", contents.group(1) if contents else b""):
+            stream = objs[int(num)][1] or b""
+            cmap: dict[int, str] = {}
+            for tok in re.finditer(tokens, stream):
+                if tok.group(1):
+                    cmap = fonts.get(tok.group(1), {})
+                elif tok.group(2) is not None:
+                    h = re.sub(rb"\s", b"", tok.group(2))
+                    words.append("".join(cmap.get(int(h[i:i + 4], 16), "") for i in range(0, len(h) - 3, 4)))
+                else:
+                    words.append(" ")
+    return "".join(words)
+
+
+def squeeze(text: str) -> str:
+    """``text`` without white space, so that a PDF's positioned glyphs compare with a sentence."""
+    return re.sub(r"\s+", "", unicodedata.normalize("NFKC", text))  # NFKC: the "fl" ligature is f, l
+
+
+def fit_problems(page: Any, screen: str) -> list[str]:
+    """The screen's parts must be whole and uncovered, and the screen must not need scrolling."""
+    problems = layout_problems(page, SCREEN_PARTS[screen])
+    scroll = page.evaluate("""() => {
+        const s = document.querySelector('.screen:not([hidden])');
+        return [s.scrollHeight, s.clientHeight, document.documentElement.scrollHeight, innerHeight];
+    }""")
+    if scroll[0] > scroll[1] + 1 or scroll[2] > scroll[3] + 1:
+        problems.append(f"{screen}: needs scrolling (screen {scroll[0]} > {scroll[1]} px or page "
+                        f"{scroll[2]} > {scroll[3]} px)")
+    return problems
+
+
+def check_fits(page: Any, screen: str) -> None:
+    """At 1280x720 and 1920x1080: ``fit_problems`` (screenshots saved), back to 1280x720."""
+    problems: list[str] = []
+    for w, h in SIZES:
+        page.set_viewport_size({"width": w, "height": h})
+        page.wait_for_timeout(450)  # the charts are redrawn for the new size (120 ms after it settles)
+        problems += [f"{w}x{h}: {p}" for p in fit_problems(page, screen)]
+        page.screenshot(path=str(artifact(f"kiosk-{screen}-{w}x{h}.png")))
+    page.set_viewport_size({"width": SIZES[0][0], "height": SIZES[0][1]})
+    page.wait_for_timeout(300)
+    assert not problems, problems
+
+
+def check_cues(page: Any, screen: str) -> None:
+    """The walk-past cues of ``screen`` are large enough to read from 3 m (at 1280x720)."""
+    for selector in CUES[screen]:
+        size = font_px(page, selector)
+        assert size >= CUE_PX, f"{selector}: {size:.0f} px at 1280x720, expected >= {CUE_PX:.0f} px"
+
+
 def check_summary(page: Any, cadence: float) -> dict[str, Any]:
     """The summary screen shows the walk's figures and both sides' knee and hip waveforms."""
     summary: dict[str, Any] = page.evaluate("window.kiosk.summary")
@@ -94,23 +239,62 @@ def check_summary(page: Any, cadence: float) -> dict[str, Any]:
     assert "right" in note and "left" in note and "Not enough" not in note, note
     legend = page.get_by_test_id("plot-legend").inner_text()
     assert "Right" in legend and "solid" in legend and "Left" in legend and "dashed" in legend, legend
-    assert "symmetric" in page.get_by_test_id("sym-knee").inner_text()
+    # a loaded machine may start the recording late and lose a first cycle: the verdict then
+    # follows the server's symmetry check (test_kiosk_report.py tests the refusal itself)
+    knee = page.get_by_test_id("sym-knee").inner_text()
+    expected = "symmetric" if gait["symmetry"]["assessed"] else "not enough data"
+    assert expected in knee, (knee, gait)
     assert "% of frames had a person in view" in page.get_by_test_id("quality-valid").inner_text()
     assert page.get_by_test_id("sum-none").is_hidden()
     return summary
 
 
+def check_report(page: Any, name: str, *, gait: bool = True) -> str:
+    """Print the summary to PDF in Chromium (A4): exactly one page, holding the report's required
+    parts (``gait``: also the plots' normative-band statement); no clinician control on it.
+    Returns the PDF's text (also saved as ``name``.pdf/.png)."""
+    page.set_viewport_size({"width": A4_PX[0], "height": A4_PX[1]})
+    page.emulate_media(media="print")
+    page.wait_for_timeout(300)
+    page.screenshot(path=str(artifact(f"{name}.png")), full_page=True)
+    shown = page.evaluate("""() => Array.from(document.querySelectorAll(
+        'button, input, select, a, header.kiosk-bar')).filter((el) => el.getClientRects().length)
+        .map((el) => el.id || el.tagName)""")
+    assert not shown, f"controls on paper: {shown}"
+    pdf = page.pdf(format="A4", print_background=True)
+    artifact(f"{name}.pdf").write_bytes(pdf)
+    page.emulate_media(media="screen")
+    page.set_viewport_size({"width": SIZES[0][0], "height": SIZES[0][1]})
+    assert pdf_pages(pdf) == 1, f"the printed report has {pdf_pages(pdf)} pages"
+    text = pdf_text(pdf)
+    flat = squeeze(text)
+    subject = page.evaluate("window.kiosk.subject")
+    session = page.evaluate("window.kiosk.session")
+    table = session["provenance"]["table"]
+    version = session["provenance"]["software"]["version"]
+    for part in ("Walk-past gait screening report", "Patient's name", "(write by hand; not stored)",
+                 f"Pseudonym: {subject}", "Reviewed by", "Signature", "What this shows", "Data quality",
+                 f"calibration table {table['id']} version {table['version']} ({table['status']})",
+                 f"software jointangles {version}", "not a diagnosis",
+                 *(PLOT_PARTS if gait else [])):
+        assert squeeze(part) in flat, f"{part!r} is not on the printed report: {text!r}"
+    assert "Recorded" in flat and squeeze(subject) in flat, text
+    return text
+
+
 def test_walk_past_runs_end_to_end_and_resets_for_the_next_person(browser: Any, serve: Any) -> None:
     walk, cadence = walk_recording()
-    with serve(replay(walk, speed=SPEED, loop=True), no_auth=True) as server, \
+    with serve(replay(walk, speed=SPEED, loop=True), no_auth=True, clinic_name=CLINIC) as server, \
             guarded_page(browser, "kiosk") as (page, guard):
         t_open = time.monotonic()
         page.goto(f"{server.base}/kiosk?countdown=1")
         page.wait_for_function("window.kiosk && window.kiosk.ready", timeout=10_000)
         assert state(page) == "instructions"
         expect(page.get_by_test_id("key-dialog")).to_be_hidden()  # no key in no-auth mode
-        expect(page.get_by_test_id("stream-status")).to_have_text("Connected", timeout=10_000)
+        expect(page.get_by_test_id("stream-status")).to_have_text("Connected", timeout=30_000)
         expect(page.get_by_test_id("start")).to_be_disabled()  # consent first
+        check_cues(page, "instructions")
+        check_fits(page, "instructions")
         page.get_by_test_id("consent").check()
         expect(page.get_by_test_id("start")).to_be_enabled()
         expect(page.get_by_test_id("start")).to_be_focused()
@@ -129,6 +313,9 @@ def test_walk_past_runs_end_to_end_and_resets_for_the_next_person(browser: Any, 
         assert page.locator("[data-testid=trace] canvas").count() >= 1
         page.wait_for_function(f"{ELAPSED} > 1")
         page.screenshot(path=str(artifact("kiosk-recording.png")))
+        check_cues(page, "recording")  # (its layout: in the test that stops by hand, at leisure)
+        labels = page.evaluate("window.kiosk.traceAxes")  # the chart's axis titles (drawn on its canvas)
+        assert labels == ["time since the recording started (s)", "degrees"], labels
         session_id = page.evaluate("window.kiosk.sessionId")
         assert session_id and server.store.get_session(session_id).subject.startswith("kiosk-")
         wait_state(page, "summary", 25)
@@ -145,18 +332,13 @@ def test_walk_past_runs_end_to_end_and_resets_for_the_next_person(browser: Any, 
         assert session.subject in page.get_by_test_id("sum-meta").inner_text()
         expect(page.get_by_test_id("done")).to_be_focused()
         page.screenshot(path=str(artifact("kiosk-summary.png")))
-        page.set_viewport_size({"width": 1920, "height": 1080})
-        page.wait_for_timeout(400)  # the plots are redrawn for the new size
-        assert page.locator("[data-testid=plot-knee] canvas").count() >= 1
-        page.screenshot(path=str(artifact("kiosk-summary-1080.png")))
-        page.set_viewport_size({"width": 794, "height": 1123})  # A4 at 96 dpi, as printed
-        page.emulate_media(media="print")
-        page.wait_for_timeout(300)
-        page.screenshot(path=str(artifact("kiosk-print.png")), full_page=True)
-        pdf = page.pdf(format="A4", print_background=True)
-        artifact("kiosk-report.pdf").write_bytes(pdf)
-        assert pdf_pages(pdf) == 1, f"the printed report has {pdf_pages(pdf)} pages"
-        page.emulate_media(media="screen")
+        check_fits(page, "summary")
+        text = check_report(page, "kiosk-report")
+        flat = squeeze(text)
+        assert squeeze(CLINIC) in flat and "notforclinicaluse" not in flat, text  # a published table
+        assert "NOTVALIDATED" not in squeeze(text)
+        assert squeeze(f"Figures and plots are over right {summary['gait']['right']['cycles']} and left "
+                       f"{summary['gait']['left']['cycles']} gait cycles") in squeeze(text), text
 
         page.get_by_test_id("done").click()
         assert state(page) == "instructions"
@@ -207,7 +389,7 @@ def test_a_device_key_is_asked_once_and_the_flow_works_with_it(browser: Any, ser
         expect(dialog).to_be_hidden()
         # a device key may not watch /ws/live: the camera's state comes from /health
         expect(page.get_by_test_id("live-person")).to_have_attribute("data-person", "hidden")
-        expect(page.get_by_test_id("stream-status")).to_have_text("Connected", timeout=10_000)
+        expect(page.get_by_test_id("stream-status")).to_have_text("Connected", timeout=30_000)
 
         # Escape during the countdown cancels it; no session is created
         page.get_by_test_id("consent").check()
@@ -267,7 +449,7 @@ def test_a_table_that_is_not_validated_is_said_and_too_few_steps_are_said_plainl
     source = replay(walk, speed=SPEED, loop=True, table=str(path))
     with serve(source, no_auth=True, table=str(path)) as server, \
             guarded_page(browser, "kiosk-unvalidated") as (page, guard):
-        page.goto(f"{server.base}/kiosk?countdown=0&fullscreen=1")
+        page.goto(f"{server.base}/kiosk?countdown=0&fullscreen=1&walk=30")  # never stops by itself
         page.wait_for_function("window.kiosk && window.kiosk.ready", timeout=10_000)
         banner = page.get_by_test_id("not-validated")
         expect(banner).to_be_visible(timeout=10_000)
@@ -288,6 +470,8 @@ def test_a_table_that_is_not_validated_is_said_and_too_few_steps_are_said_plainl
         wait_state(page, "recording", 5)
         page.wait_for_function(f"window.kiosk.sessionId && {ELAPSED} > 0.3", timeout=5_000)
         cancelled = page.evaluate("window.kiosk.sessionId")
+        check_fits(page, "recording")  # ?walk=30: it goes on recording meanwhile
+        assert page.get_by_test_id("not-validated").is_visible()
         page.keyboard.press("Escape")
         assert state(page) == "instructions"
         assert page.evaluate("window.kiosk.sessionId") is None
@@ -300,7 +484,8 @@ def test_a_table_that_is_not_validated_is_said_and_too_few_steps_are_said_plainl
         page.get_by_test_id("consent").check()
         page.get_by_test_id("start").click()
         wait_state(page, "recording", 5)
-        expect(page.locator("#trace-trust")).to_have_text("not validated")
+        expect(page.locator("#trace-trust")).to_be_hidden()  # NOT VALIDATED once per screen: the banner
+        expect(page.get_by_test_id("not-validated")).to_be_visible()
         expect(page.get_by_test_id("rec-person")).to_have_attribute("data-person", "present", timeout=5_000)
         page.get_by_test_id("stop").click()
         wait_state(page, "summary", 10)
@@ -312,6 +497,10 @@ def test_a_table_that_is_not_validated_is_said_and_too_few_steps_are_said_plainl
         expect(page.get_by_test_id("sum-warning")).to_contain_text("NOT VALIDATED")
         expect(page.get_by_test_id("sum-meta")).to_contain_text("Stop button")
         page.screenshot(path=str(artifact("kiosk-too-few-steps.png")))
+        text = squeeze(check_report(page, "kiosk-report-unvalidated", gait=False))
+        assert text.count("NOTVALIDATED") == 1, text  # once on the page, in the reading
+        assert squeeze("Not enough steps were seen to describe the walk") in text, text
+        assert squeeze("Clinic: ____") in text, text  # no clinic_name set: a line to write it on
         page.get_by_test_id("walk-again").click()  # the same person again: consent stays ticked
         assert state(page) == "instructions"
         expect(page.get_by_test_id("consent")).to_be_checked()

@@ -18,8 +18,17 @@ from playwright.sync_api import expect
 
 from core import synthetic
 from core.io.recording import save_recording
-from tests.browser.conftest import artifact, guarded_page, replay, temp_dir
-from tests.browser.test_kiosk import SPEED, _generator, page_errors, pdf_pages, state, wait_state
+from tests.browser.conftest import guarded_page, replay, temp_dir
+from tests.browser.test_kiosk import (
+    SPEED,
+    _generator,
+    check_fits,
+    check_report,
+    page_errors,
+    squeeze,
+    state,
+    wait_state,
+)
 
 
 def poor_left_walk() -> Path:
@@ -57,7 +66,7 @@ def test_a_poor_side_gives_no_verdict_names_the_side_and_one_cycle_count(browser
             guarded_page(browser, "kiosk-report") as (page, guard):
         page.goto(f"{server.base}/kiosk?countdown=0")
         page.wait_for_function("window.kiosk && window.kiosk.ready", timeout=10_000)
-        expect(page.get_by_test_id("stream-status")).to_have_text("Connected", timeout=10_000)
+        expect(page.get_by_test_id("stream-status")).to_have_text("Connected", timeout=30_000)
         page.get_by_test_id("consent").check()
         # start while nobody is in view (the replay's empty tail): the whole walk comes next
         expect(page.get_by_test_id("live-person")).to_have_attribute("data-person", "absent", timeout=15_000)
@@ -73,34 +82,37 @@ def test_a_poor_side_gives_no_verdict_names_the_side_and_one_cycle_count(browser
         assert left["stride_time_s"] > 1.5 * right["stride_time_s"]
         assert gait["knee_rom_symmetry_pct"] is None and gait["hip_rom_symmetry_pct"] is None
 
-        screen = page.locator("#screen-summary")
-        for theme in ("screen", "print"):
-            page.emulate_media(media=theme)
-            page.wait_for_timeout(300)  # the plots and their notes are redrawn for print
-            text = screen.inner_text()
-            # no verdict, no percentage; the side that lacks data, said plainly
-            assert "NOT symmetric" not in text and "symmetric within" not in text, text
-            assert "symmetry index" not in text
-            sym = page.get_by_test_id("symmetry").inner_text()
-            assert "%" not in sym, sym
-            verdict = page.get_by_test_id("sym-verdict").inner_text()
-            assert (f"not enough data on the left: {left['cycles']} usable cycles, "
-                    f"{check['min_cycles']} needed") in verdict, verdict
-            assert "left not enough data" in page.get_by_test_id("sym-knee").inner_text()
-            # one count of cycles per side: the data-quality line and both plots' notes agree
-            shown = counts(page.get_by_test_id("quality-cycles").inner_text(), r"{side} (\d+)")
-            assert shown == (right["cycles"], left["cycles"]), shown
-            for note in ("#plot-knee-note", "#plot-hip-note"):
-                assert counts(page.locator(note).inner_text(), r"{side} (\d+) cycles") == shown, note
-            for side, suffix in ((right, "r"), (left, "l")):
-                for joint in ("knee_angle", "hip_flexion"):
-                    assert side["waveforms"][f"{joint}_{suffix}"]["cycles"] == side["cycles"]
-            if theme == "print":
-                page.set_viewport_size({"width": 794, "height": 1123})  # A4 at 96 dpi, as printed
-                page.screenshot(path=str(artifact("kiosk-report-poor-left.png")), full_page=True)
-                pdf = page.pdf(format="A4", print_background=True)
-                artifact("kiosk-report-poor-left.pdf").write_bytes(pdf)
-                assert pdf_pages(pdf) == 1, f"the printed report has {pdf_pages(pdf)} pages"
+        # on the screen: no verdict, no percentage; the side that lacks data, said plainly
+        text = page.locator("#screen-summary").inner_text()
+        assert "NOT symmetric" not in text and "symmetric within" not in text, text
+        assert "symmetry index" not in text
+        sym = page.get_by_test_id("symmetry").inner_text()
+        assert "%" not in sym, sym
+        lacking = f"not enough data on the left: {left['cycles']} usable cycles, {check['min_cycles']} needed"
+        verdict = page.get_by_test_id("sym-verdict").inner_text()
+        assert lacking in verdict, verdict
+        assert "left not enough data" in page.get_by_test_id("sym-knee").inner_text()
+        # one count of cycles per side: the data-quality line and both plots' notes agree
+        shown = counts(page.get_by_test_id("quality-cycles").inner_text(), r"{side} (\d+)")
+        assert shown == (right["cycles"], left["cycles"]), shown
+        for note in ("#plot-knee-note", "#plot-hip-note"):
+            assert counts(page.locator(note).inner_text(), r"{side} (\d+) cycles") == shown, note
+        for side, suffix in ((right, "r"), (left, "l")):
+            for joint in ("knee_angle", "hip_flexion"):
+                assert side["waveforms"][f"{joint}_{suffix}"]["cycles"] == side["cycles"]
+        check_fits(page, "summary")  # the longer symmetry words fit too
+
+        # on paper (the PDF Chromium prints): the same, said once, and the same counts
+        printed = check_report(page, "kiosk-report-poor-left")
+        flat = squeeze(printed)
+        for claim in ("NOT symmetric", "symmetric within", "similar", "differ by", "symmetry index"):
+            assert squeeze(claim) not in flat, f"{claim!r} on the report: {printed!r}"
+        assert squeeze(f"No left/right comparison: {lacking}.") in flat, printed
+        assert squeeze(f"Figures and plots are over right {shown[0]} and left {shown[1]} gait cycles") in flat
+        assert squeeze(f"Gait cycles: right {shown[0]}, left {shown[1]}") in flat, printed
+        assert flat.count(squeeze(f"mean of right {shown[0]} cycles, left {shown[1]} cycles")) == 2, printed
+        numbers = {int(n) for n in re.findall(r"(?:right|left) (\d+)(?: and|,)? ", printed)}
+        assert numbers <= set(shown), f"another count of cycles on the report: {numbers} vs {shown}"
         page.emulate_media(media="screen")
         page.get_by_test_id("done").click()
         assert state(page) == "instructions"

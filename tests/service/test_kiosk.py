@@ -169,3 +169,33 @@ def test_a_kiosk_cannot_read_other_sessions(store: SqliteStore) -> None:
     refused_reads = [e for e in store.list_audit(session_id=theirs, limit=100).items
                      if e.action.startswith(("read", "export"))]
     assert refused_reads and all(e.actor != f"key:{kiosk.split('_')[1]}" for e in refused_reads)
+
+
+def test_the_clinic_name_is_a_setting_and_reaches_the_report(store: SqliteStore) -> None:
+    import argparse
+
+    from service.server.settings import SettingsError, add_arguments, settings_from
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert Settings().clinic_name is None
+    spaced = settings_from(env={"JOINTANGLES_CLINIC_NAME": "  Riverside  Physio "})
+    assert spaced.clinic_name == "Riverside Physio"
+    assert settings_from(env={"JOINTANGLES_CLINIC_NAME": ""}).clinic_name is None
+    flag = parser.parse_args(["--clinic-name", "Hall 2 Clinic"])
+    both = settings_from(flag, env={"JOINTANGLES_CLINIC_NAME": "other"})
+    assert both.clinic_name == "Hall 2 Clinic"  # the flag wins
+    with pytest.raises(SettingsError, match="clinic_name: expected at most 120"):
+        Settings(clinic_name="x" * 121)
+    with pytest.raises(SettingsError, match="clinic_name: expected printable"):
+        Settings(clinic_name="Clinic\x00")
+
+    kiosk = store.create_api_key(name="kiosk hall 2", role=Role.DEVICE)[1]
+    app = create_app(settings=Settings(instance=instance(), clinic_name="Riverside Physio"), store=store,
+                     source=walk_replay())
+    with running(app) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30) as http:
+        assert http.get("/api/report").status_code == 401  # a key, as for every API route
+        info = http.get("/api/report", headers=bearer(kiosk))
+    assert info.status_code == 200, info.text
+    assert info.json()["clinic_name"] == "Riverside Physio"
+    assert info.json()["software"]["name"] == "jointangles" and info.json()["software"]["version"]

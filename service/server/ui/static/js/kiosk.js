@@ -12,11 +12,17 @@
 //   the stream's own clock (frame.t); or after ?max=SECONDS (30) on the wall clock; or by Stop.
 // - summary: the session's summary (core.analysis.summary): cadence, steps, speed, stride time, knee and hip
 //   waveforms over the gait cycle per side, symmetry, data quality. Print, or Done. It clears itself
-//   after ?reset=SECONDS (60) without a touch or a key.
+//   after ?reset=SECONDS (60) without a touch or a key. Print gives the one-page A4 report
+//   (report.js), drawn with the summary and shown only on paper.
 // A key is asked once (a `device` key, remembered on this device); with --no-auth none is asked.
 
 import { Api, ApiError, forgetKey, signIn } from "/static/js/api.js";
 import { channelsFor } from "/static/js/channels.js";
+import {
+  cycleCount, fixed, gaitUsable, legendWords, loud, notValidated, num, plotNote, sideRom, symmetryCheck,
+  symmetryWords, tracePlot, wavePlot,
+} from "/static/js/gaitview.js";
+import { clearReport, renderReport } from "/static/js/report.js";
 
 const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
@@ -40,7 +46,7 @@ const config = {
 /** What the tests (and a curious engineer) can read; cleared for every person. */
 const kiosk = {
   state: "instructions", summary: null, sessionId: null, subject: null, session: null,
-  stopReason: null, hello: null, error: null, config, ready: false,
+  stopReason: null, hello: null, error: null, config, ready: false, reportInfo: null,
 };
 window.kiosk = kiosk;
 
@@ -141,20 +147,6 @@ function onHello(hello) {
   const banner = $("not-validated");
   banner.hidden = !warning;
   banner.textContent = loud(warning);
-}
-
-/** The warning, starting with NOT VALIDATED once. */
-function loud(warning) {
-  if (!warning) return "";
-  return /not validated/i.test(warning) ? warning : `NOT VALIDATED: ${warning}`;
-}
-
-/** Words for a table that is not clinical, or "" when it is. `table` as in a hello or provenance. */
-function notValidated(table, warning = "") {
-  if (!table) return warning || "";
-  const clinical = table.clinical ?? table.is_clinical;
-  if (clinical !== false && !warning) return "";
-  return warning || `the calibration table ${table.id} is "${table.status}": not for clinical use`;
 }
 
 // -- the live preview on the instructions screen ----------------------------------------------
@@ -320,7 +312,7 @@ async function beginRecording() {
     onHello(ev.detail.hello);
     traceIdx = channelsFor(ev.detail.hello, ["knee_angle"]);
     const trust = traceIdx.find((c) => !c.clinical);
-    $("trace-trust").hidden = !trust;
+    $("trace-trust").hidden = !trust || !$("not-validated").hidden; // NOT VALIDATED once on the screen
     $("trace-trust").textContent = trust ? "not validated" : "";
   });
   rec.addEventListener("frame", (ev) => onRecFrame(ev.detail.frame));
@@ -436,62 +428,15 @@ async function cancelRecording() {
   announce("Cancelled.");
 }
 
-const PALETTE = {
-  screen: { fg: "#f4f6f8", grid: "#3a4350", r: "#ff9f43", l: "#54a0ff",
-            rFill: "rgba(255,159,67,0.22)", lFill: "rgba(84,160,255,0.22)" },
-  print: { fg: "#000000", grid: "#bbbbbb", r: "#b35900", l: "#1f5fbf",
-           rFill: "rgba(179,89,0,0.18)", lFill: "rgba(31,95,191,0.18)" },
-};
-const DASH = { r: [], l: [12, 7] };
-const SIDE_WORDS = { r: "Right", l: "Left" };
-
-function axes(p, xLabel, yLabel) {
-  const ax = { stroke: p.fg, grid: { stroke: p.grid, width: 1 }, ticks: { stroke: p.grid }, font: "16px system-ui, sans-serif",
-               labelFont: "bold 16px system-ui, sans-serif" };
-  return [{ ...ax, label: xLabel, size: 34, labelSize: 22 }, { ...ax, label: yLabel, size: 50, labelSize: 22 }];
-}
-
 function makeTrace() {
   const el = $("trace");
   el.textContent = "";
-  const p = PALETTE.screen;
   traceData = [[], [], []];
   traceT0 = null;
   traceIdx = kiosk.hello ? channelsFor(kiosk.hello, ["knee_angle"]) : [];
-  trace = new uPlot({
-    width: Math.max(300, el.clientWidth), height: Math.max(160, el.clientHeight),
-    legend: { show: false }, cursor: { show: false },
-    scales: { x: { time: false }, y: { range: [-10, 80] } },
-    axes: axes(p, "seconds", "degrees").map((a, i) => (i === 0 ? { ...a, space: 90 } : a)),
-    series: [{}, { label: "Right knee", stroke: p.r, width: 3, dash: DASH.r, points: { show: false } },
-             { label: "Left knee", stroke: p.l, width: 3, dash: DASH.l, points: { show: false } }],
-  }, traceData, el);
+  trace = tracePlot(uPlot, el, traceData);
+  kiosk.traceAxes = trace.axes.map((a) => a.label); // drawn on the canvas: the tests read them here
   legendWords($("trace-legend"), "screen");
-}
-
-function legendWords(el, theme) {
-  el.textContent = "";
-  for (const side of ["r", "l"]) {
-    const item = document.createElement("span");
-    item.className = "legend-item";
-    item.append(swatch(side, theme), ` ${SIDE_WORDS[side]}: ${side === "r" ? "orange, solid line" : "blue, dashed line"}`);
-    el.append(item);
-  }
-}
-
-function swatch(side, theme) {
-  const ns = "http://www.w3.org/2000/svg";
-  const svg = document.createElementNS(ns, "svg");
-  svg.setAttribute("width", "46");
-  svg.setAttribute("height", "14");
-  svg.setAttribute("aria-hidden", "true");
-  svg.classList.add(`swatch-${side}`);
-  const line = document.createElementNS(ns, "line");
-  for (const [k, v] of Object.entries({ x1: 2, y1: 7, x2: 44, y2: 7, "stroke-width": 4 })) line.setAttribute(k, v);
-  line.setAttribute("stroke", PALETTE[theme][side]);
-  if (DASH[side].length) line.setAttribute("stroke-dasharray", DASH[side].join(" "));
-  svg.append(line);
-  return svg;
 }
 
 // -- summary ------------------------------------------------------------------------------------
@@ -499,22 +444,6 @@ function swatch(side, theme) {
 let plots = [];
 let resetAt = 0;
 let resetTimer = null;
-
-const num = (v) => (typeof v === "number" && Number.isFinite(v) ? v : null);
-const fixed = (v, d) => (num(v) === null ? "—" : v.toFixed(d));
-
-function gaitUsable(summary) {
-  const g = summary && summary.gait;
-  if (!summary || summary.analysed !== "walking" || !g) return false;
-  if (num(g.cadence_steps_per_min) === null || !(g.steps >= 4)) return false;
-  return Boolean(wave(g, "r", "knee_angle") || wave(g, "l", "knee_angle"));
-}
-
-function wave(g, side, joint) {
-  const s = side === "r" ? g.right : g.left;
-  const w = s && s.waveforms ? s.waveforms[`${joint}_${side}`] : null;
-  return w && Array.isArray(w.mean) && w.mean.length > 1 ? w : null;
-}
 
 function tile(dl, testid, label, value, unit, note = "") {
   const box = document.createElement("div");
@@ -548,35 +477,6 @@ function li(list, text, testid) {
   item.textContent = text;
   if (testid) item.dataset.testid = testid;
   list.append(item);
-}
-
-function symmetryWords(si) {
-  if (num(si) === null) return "not measured";
-  if (si <= 5) return `symmetric within 5 % (symmetry index ${si.toFixed(1)} %)`;
-  if (si <= 10) return `symmetric within 10 % (symmetry index ${si.toFixed(1)} %)`;
-  return `NOT symmetric: left and right differ by ${si.toFixed(0)} % (symmetry index)`;
-}
-
-/** The server's verdict on whether left and right may be compared (core.analysis.gait's
- *  symmetry check: both sides with at least min_cycles usable cycles, stride times that agree). */
-function symmetryCheck(g) {
-  if (g.symmetry) return g.symmetry;
-  return { assessed: false, side: null, message: "not enough data", min_cycles: 0 };
-}
-
-/** A side's ROM in degrees, or words when that side has too little data to be shown. */
-function sideRom(g, side, key) {
-  const check = symmetryCheck(g);
-  const s = side === "r" ? g.right : g.left;
-  const ok = s && (check.assessed || (check.side !== side && check.side !== null && s.cycles >= check.min_cycles));
-  return ok ? `${fixed(s[key], 0)}°` : "not enough data";
-}
-
-/** One count of cycles per side: the usable cycles (knee and hip seen throughout), which the
- *  plots' means and the ROM are over. */
-function cycleCount(g, side) {
-  const s = side === "r" ? g.right : g.left;
-  return s ? s.cycles : 0;
 }
 
 function renderSummary() {
@@ -616,9 +516,11 @@ function renderSummary() {
     $("sum-none").hidden = true;
     $("sum-body").hidden = false;
     renderFigures(s);
-    renderPlots("screen");
+    renderPlots();
     announce(`Result: cadence ${fixed(s.gait.cadence_steps_per_min, 0)} steps per minute, ${s.gait.steps} steps.`);
   }
+  renderReport({ uPlot, summary: s, session, subject: kiosk.subject, info: kiosk.reportInfo, when,
+                 warning: loud(warning), durationS: s && s.quality ? s.quality.duration_s : kiosk.recordedS });
   armReset();
   $("done").focus();
 }
@@ -666,72 +568,31 @@ function renderFigures(s) {
     ? `${gaps} gaps (${q.missing_frames} frames missing), ${dropped} dropped` : "no gaps, none dropped"), "quality-rate");
   li(list, `Gait cycles analysed: right ${cycleCount(g, "r")}, left ${cycleCount(g, "l")} ` +
      `(knee and hip seen throughout; ${check.min_cycles || 5} per side needed to compare sides)`, "quality-cycles");
-  const prov = (kiosk.session && kiosk.session.provenance) || {};
-  if (prov.table) {
-    const est = prov.estimator && prov.estimator.name ? `, estimator ${prov.estimator.name}` : "";
-    li(list, `Angles: table ${prov.table.id} ${prov.table.version} (${prov.table.status})${est}`, "quality-method");
-    list.lastChild.classList.add("print-only");
-  }
 }
 
-function renderPlots(theme) {
+function renderPlots() {
   for (const p of plots) p.destroy();
   plots = [];
   const s = kiosk.summary;
   if (kiosk.state !== "summary" || !gaitUsable(s)) return;
-  legendWords($("plot-legend"), theme);
+  legendWords($("plot-legend"), "screen");
   const band = document.createElement("span");
   band.className = "legend-item";
   band.textContent = "Shaded band: ± 1 SD";
   $("plot-legend").append(band);
-  const size = theme === "print" ? { width: 330, height: 210 } : null;
-  plots.push(wavePlot($("plot-knee"), $("plot-knee-note"), s.gait, "knee_angle", theme, size));
-  plots.push(wavePlot($("plot-hip"), $("plot-hip-note"), s.gait, "hip_flexion", theme, size));
-}
-
-function wavePlot(el, note, g, joint, theme, size) {
-  el.textContent = "";
-  const p = PALETTE[theme];
-  const n = (wave(g, "r", joint) || wave(g, "l", joint)).mean.length;
-  const x = Array.from({ length: n }, (_, i) => (100 * i) / (n - 1));
-  const data = [x];
-  const series = [{}];
-  const bands = [];
-  const missing = [];
-  const cycles = [];
-  for (const side of ["r", "l"]) {
-    const w = wave(g, side, joint);
-    const mean = w ? w.mean : x.map(() => null);
-    const sd = w ? w.sd.map((v) => (num(v) === null ? 0 : v)) : x.map(() => 0);
-    const hi = mean.map((m, i) => (m === null ? null : m + sd[i]));
-    const lo = mean.map((m, i) => (m === null ? null : m - sd[i]));
-    const base = data.length;
-    data.push(mean, hi, lo);
-    series.push(
-      { label: `${SIDE_WORDS[side]} mean`, stroke: p[side], width: 3, dash: DASH[side], points: { show: false } },
-      { label: `${SIDE_WORDS[side]} +1 SD`, stroke: "transparent", points: { show: false } },
-      { label: `${SIDE_WORDS[side]} -1 SD`, stroke: "transparent", points: { show: false } },
-    );
-    bands.push({ series: [base + 1, base + 2], fill: p[`${side}Fill`] });
-    if (w) cycles.push(`${SIDE_WORDS[side].toLowerCase()} ${cycleCount(g, side)} cycles`);
-    else missing.push(SIDE_WORDS[side].toLowerCase());
+  for (const joint of ["knee_angle", "hip_flexion"]) {
+    const key = joint === "knee_angle" ? "knee" : "hip";
+    $(`plot-${key}-note`).textContent = plotNote(s.gait, joint);
+    plots.push(wavePlot(uPlot, $(`plot-${key}`), s.gait, joint, "screen"));
   }
-  note.textContent = (cycles.length ? `mean of ${cycles.join(", ")}. ` : "") +
-    (missing.length ? `Not enough cycles on the ${missing.join(" and ")} side to draw.` : "");
-  const w = size ? size.width : Math.max(280, el.clientWidth);
-  const h = size ? size.height : Math.max(150, el.clientHeight);
-  return new uPlot({
-    width: w, height: h, legend: { show: false }, cursor: { show: false },
-    scales: { x: { time: false, range: [0, 100] } },
-    axes: axes(p, "% of gait cycle", "degrees"), series, bands,
-  }, data, el);
 }
 
+/** The charts follow their boxes' sizes (the window, full screen, a font that loaded late). */
 function resizePlots() {
-  if (kiosk.state === "summary" && plots.length && !printing) renderPlots("screen");
+  if (kiosk.state === "summary" && plots.length) renderPlots();
   if (trace) {
     const el = $("trace");
-    trace.setSize({ width: Math.max(300, el.clientWidth), height: Math.max(160, el.clientHeight) });
+    trace.setSize({ width: Math.max(300, el.clientWidth), height: Math.max(140, el.clientHeight) });
   }
 }
 
@@ -767,6 +628,7 @@ function clearPerson({ keepConsent = false } = {}) {
   endRecordingStream();
   for (const p of plots) p.destroy();
   plots = [];
+  clearReport();
   for (const id of ["tiles", "symmetry", "quality", "sum-meta", "sum-none", "plot-legend", "plot-knee",
                     "plot-hip", "plot-knee-note", "plot-hip-note", "reset-note", "sum-warning", "error-text"]) {
     $(id).textContent = "";
@@ -857,14 +719,6 @@ function onKey(ev) {
   }
 }
 
-let printing = false;
-
-function printTheme(on) {
-  if (printing === on || kiosk.state !== "summary") return;
-  printing = on;
-  renderPlots(on ? "print" : "screen");
-}
-
 function wire() {
   const consent = $("consent");
   consent.addEventListener("change", () => {
@@ -876,11 +730,7 @@ function wire() {
   $("cancel-countdown").addEventListener("click", cancelCountdown);
   $("stop").addEventListener("click", () => (rec ? finishRecording("button") : cancelRecording()));
   $("cancel-recording").addEventListener("click", cancelRecording);
-  $("print").addEventListener("click", () => {
-    printTheme(true);
-    window.print(); // blocks in Chromium until the dialog closes (afterprint may not come headless)
-    printTheme(false);
-  });
+  $("print").addEventListener("click", () => window.print()); // the report is drawn already
   $("done").addEventListener("click", () => done());
   $("error-back").addEventListener("click", () => done());
   $("error-signin").addEventListener("click", signInAgain);
@@ -896,14 +746,14 @@ function wire() {
     wantFullscreen();
     for (const type of ["pointerdown", "keydown"]) document.addEventListener(type, wantFullscreen);
   }
-  window.addEventListener("beforeprint", () => printTheme(true));
-  window.addEventListener("afterprint", () => printTheme(false));
-  matchMedia("print").addEventListener("change", (ev) => printTheme(ev.matches));
   let resizeTimer = null;
-  window.addEventListener("resize", () => {
+  const later = () => {
     clearTimeout(resizeTimer);
-    resizeTimer = setTimeout(resizePlots, 150);
-  });
+    resizeTimer = setTimeout(resizePlots, 120);
+  };
+  window.addEventListener("resize", later);
+  const boxes = new ResizeObserver(later); // a chart sits in its box (CSS), so drawing never resizes it
+  for (const id of ["trace", "plot-knee", "plot-hip"]) boxes.observe($(id));
   const n = config.countdownS;
   $("countdown-words").textContent = n === 0 ? "Then walk" : n === 1 ? "After a 1-second countdown, walk"
     : `After a ${Array.from({ length: n }, (_, i) => n - i).join("-")} countdown, walk`;
@@ -927,6 +777,7 @@ async function main() {
     fail(err, "The server could not be reached");
     return;
   }
+  kiosk.reportInfo = await api.get("/api/report").catch(() => null); // the clinic's name, the version
   startPreview();
   kiosk.ready = true;
   $("consent").focus();
