@@ -2,19 +2,21 @@
 pseudonyms are restricted to a safe charset at creation and import; an erase takes the subject
 in the JSON body (so a legacy pseudonym with ``/`` can go too); after erasure no byte of the
 pseudonym is left in the database file or its ``-wal``; audit rows hold a keyed hash of the
-pseudonym, never the pseudonym, and filtering the audit log by subject still works."""
+pseudonym, never the pseudonym, and filtering the audit log by subject still works. Each test
+runs on both store backends (SQLite, PostgreSQL: ``tests/stores.py``) except the scan of
+SQLite's files."""
 
 from __future__ import annotations
 
 import hashlib
 import hmac
 import os
-import sqlite3
 import stat
 import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -23,15 +25,25 @@ from service.capture.worker import WorkerConfig
 from service.server.app import create_app
 from service.server.settings import Settings
 from service.store import Role, SqliteStore
+from service.store.postgres import PostgresStore
 from tests.service.serving import CONSENT, instance, running, wait_ready
+from tests.stores import execute_raw
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUAT = ROOT / "examples" / "squat_soma.npz"
 RULE = "expected 1-64 characters of A-Z a-z 0-9 . _ -"
+AnyStore = SqliteStore | PostgresStore
 
 
 @pytest.fixture
-def served(store: SqliteStore) -> Iterator[httpx.Client]:
+def store(make_store: Any) -> AnyStore:
+    """A store of each backend (this file's own; closed by ``make_store``)."""
+    s: AnyStore = make_store()
+    return s
+
+
+@pytest.fixture
+def served(store: AnyStore) -> Iterator[httpx.Client]:
     """The app on a replay of the squat example, behind an admin key."""
     _, key = store.create_api_key(name="admin", role=Role.ADMIN)
     source = WorkerConfig(source=f"replay:{SQUAT}", table="soma_gemx", replay_speed=4.0, loop=True)
@@ -63,16 +75,19 @@ def _files(store: SqliteStore) -> bytes:
     return data
 
 
-@pytest.mark.parametrize("subject", ["a/b", "../x", "P 1", "ü-patient", "x" * 65, "a?b", "a%2Fb"])
-def test_a_pseudonym_outside_the_safe_charset_is_refused_with_the_rule(served: httpx.Client,
-                                                                       subject: str) -> None:
-    made = served.post("/api/sessions", json={"subject": subject, "consent": CONSENT})
-    assert made.status_code == 422, made.text
-    assert (RULE if len(subject) <= 64 else "at most 64 characters") in made.text  # the body model's own
-    http_post = served.post("/api/sessions/import", content=SQUAT.read_bytes(),
-                            params={"subject": subject, "consent_by": "physio A", "table": "soma_gemx"})
-    assert http_post.status_code == 422, http_post.text
-    assert (RULE if len(subject) <= 64 else "at most 64 characters") in http_post.text
+UNSAFE = ("a/b", "../x", "P 1", "ü-patient", "x" * 65, "a?b", "a%2Fb")
+
+
+def test_a_pseudonym_outside_the_safe_charset_is_refused_with_the_rule(served: httpx.Client) -> None:
+    """Every unsafe pseudonym, on one server per backend (a server per pseudonym costs minutes)."""
+    for subject in UNSAFE:
+        made = served.post("/api/sessions", json={"subject": subject, "consent": CONSENT})
+        assert made.status_code == 422, (subject, made.text)
+        assert (RULE if len(subject) <= 64 else "at most 64 characters") in made.text  # the body model's
+        http_post = served.post("/api/sessions/import", content=SQUAT.read_bytes(),
+                                params={"subject": subject, "consent_by": "physio A", "table": "soma_gemx"})
+        assert http_post.status_code == 422, (subject, http_post.text)
+        assert (RULE if len(subject) <= 64 else "at most 64 characters") in http_post.text
     assert served.get("/api/sessions").json()["total"] == 0
 
 
@@ -84,15 +99,12 @@ def test_a_safe_pseudonym_is_accepted_at_creation_and_import(served: httpx.Clien
     assert imported.status_code == 201, imported.text
 
 
-def test_a_legacy_pseudonym_with_a_slash_is_erased_through_the_body(store: SqliteStore,
+def test_a_legacy_pseudonym_with_a_slash_is_erased_through_the_body(store: AnyStore,
                                                                     served: httpx.Client) -> None:
     """Sessions stored before the charset rule keep their odd pseudonyms: the body erase reaches them."""
-    conn = sqlite3.connect(store.path)  # what an older version of the service accepted
-    with conn:
-        for _ in range(2):
-            conn.execute("INSERT INTO sessions (id, subject, consent, provenance, created_at) "
-                         "VALUES (?, 'ward 3/bed 2', '{}', '{}', ?)", (uuid.uuid4().hex, time.time()))
-    conn.close()
+    for _ in range(2):  # what an older version of the service accepted
+        execute_raw(store, "INSERT INTO sessions (id, subject, consent, provenance, created_at) "
+                           f"VALUES ('{uuid.uuid4().hex}', 'ward 3/bed 2', '{{}}', '{{}}', {time.time()})")
     assert served.get("/api/sessions", params={"subject": "ward 3/bed 2"}).json()["total"] == 2
     erased = served.post("/api/subjects/erase", json={"subject": "ward 3/bed 2"})
     assert erased.status_code == 200, erased.text
@@ -104,6 +116,7 @@ def test_a_legacy_pseudonym_with_a_slash_is_erased_through_the_body(store: Sqlit
     assert len(served.post("/api/subjects/P-PATH/erase").json()["sessions"]) == 1
 
 
+@pytest.mark.parametrize("backend", ["sqlite"])  # SQLite's files; PostgreSQL: tests/service/test_store.py
 def test_after_erasure_no_byte_of_the_pseudonym_is_left_in_the_database_or_its_wal(
         store: SqliteStore, served: httpx.Client) -> None:
     pseudonym, kept = "Zq7-erase-me", "Kp4-keep-me"
@@ -124,7 +137,7 @@ def test_after_erasure_no_byte_of_the_pseudonym_is_left_in_the_database_or_its_w
 
 
 def test_audit_rows_hold_a_keyed_hash_of_the_pseudonym_and_the_subject_filter_still_works(
-        store: SqliteStore, served: httpx.Client) -> None:
+        store: AnyStore, served: httpx.Client) -> None:
     pseudonym = "P-audit-7"
     sid = _record(served, pseudonym, 0.3)
     assert served.get(f"/api/sessions/{sid}").status_code == 200
@@ -137,9 +150,7 @@ def test_audit_rows_hold_a_keyed_hash_of_the_pseudonym_and_the_subject_filter_st
     want = hmac.new(key, pseudonym.encode(), hashlib.sha256).hexdigest()
     for entry in log["items"]:
         assert entry["subject"] != pseudonym and want.startswith(entry["subject"]), entry
-    conn = sqlite3.connect(store.path)
-    stored = {r[0] for r in conn.execute("SELECT subject FROM audit_log WHERE subject IS NOT NULL")}
-    conn.close()
+    stored = {r[0] for r in execute_raw(store, "SELECT subject FROM audit_log WHERE subject IS NOT NULL")}
     assert pseudonym not in stored and stored, stored
     erased = served.post("/api/subjects/erase", json={"subject": pseudonym}).json()
     after = served.get("/api/audit", params={"subject": pseudonym}).json()["items"]
