@@ -25,8 +25,9 @@ from fastapi.responses import JSONResponse
 from service.capture.supervisor import WorkerConfig, WorkerSupervisor
 from service.server import admin, guards, health, metrics, pages, preview, streams, subjects, tickets
 from service.server import report as report_info
-from service.server.access import KeyVerifier, TicketBook
+from service.server.access import KeyVerifier
 from service.server.broadcast import Broadcaster
+from service.server.bus import BusUnavailableError, make_bus
 from service.server.ingest import camera, ingest
 from service.server.ingest.link import IngestHub
 from service.server.live import LiveStream, StreamExtractor
@@ -52,8 +53,9 @@ def create_app(*, settings: Settings, store: Store, source: WorkerConfig,
                keys: KeyVerifier | None = None) -> FastAPI:
     """The service (see module docstring)."""
     source = replace(source, preview=settings.preview)  # the setting decides, nothing else
+    bus = make_bus(settings)  # LocalBus unless --redis: then streams and tickets are replica-wide
     runtime = Runtime(settings=settings, source=source, store=store, keys=keys or StoreKeys(store),
-                      tickets=TicketBook())
+                      tickets=bus.tickets, bus=bus)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -76,6 +78,7 @@ def create_app(*, settings: Settings, store: Store, source: WorkerConfig,
     app.state.ingest = hub = IngestHub(runtime)
     hub.on_register = lambda link, stream: invite_stream_started(runtime, store, link.session, stream)
     hub.on_unregister = lambda link, stream: invite_stream_ended(runtime, store, link.session)
+    bus.owner_of = lambda sid: None if (link := hub.links.get(sid)) is None else link.access
     return app
 
 
@@ -87,6 +90,7 @@ async def _start(rt: Runtime) -> None:
     if interrupted:
         log.warning("sessions left recording by a stopped server, now marked interrupted: %s",
                     ", ".join(interrupted))
+    await rt.bus.start(rt.streams)
     waiting = arm_waiting_sessions(rt, rt.store, now=time.time())  # each ends at its deadline
     if waiting:
         log.info("sessions waiting for their patient to reconnect: %s", ", ".join(waiting))
@@ -121,6 +125,7 @@ async def _stop(rt: Runtime) -> None:
     await stop_all_recordings(rt, reason="the server shut down while recording")
     for task in rt.tasks:
         await Broadcaster.cancel(task)
+    await rt.bus.close()
     for stream in rt.streams.values():
         if stream.reader is not None:
             stream.reader.close()
@@ -141,6 +146,10 @@ def _error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StoreUnavailableError)
     async def unavailable(_: Request, exc: StoreUnavailableError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=503, headers={"Retry-After": "1"})
+
+    @app.exception_handler(BusUnavailableError)
+    async def bus_unavailable(_: Request, exc: BusUnavailableError) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=503, headers={"Retry-After": "1"})
 
     @app.exception_handler(ValueError)

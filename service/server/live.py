@@ -14,6 +14,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -23,10 +24,10 @@ from core.filters import FilterSpec
 from core.tables import Table, load_table
 from service.frames import RotationFrame, StreamInfo
 from service.server.broadcast import Broadcaster
-from service.server.protocol import encode_frame, hello_message
+from service.server.protocol import EncodedFrame, encode_frame, hello_message
 from service.shm.ring_buffer import RingReader
 
-__all__ = ["FrameListener", "LiveFrame", "LiveStream", "StreamExtractor"]
+__all__ = ["FrameListener", "FrameOutlet", "LiveFrame", "LiveStream", "StreamExtractor"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -46,6 +47,15 @@ class LiveFrame:
 
 
 FrameListener = Callable[[LiveFrame], None]
+
+
+class FrameOutlet(Protocol):
+    """Where a stream's encoded frames and hellos also go, besides its own viewers (the bus that
+    publishes them to other replicas, service/server/bus/). Called on the loop; never waits."""
+
+    def frame(self, encoded: EncodedFrame) -> None: ...
+
+    def hello(self, hello: str) -> None: ...
 
 
 class StreamExtractor:
@@ -105,6 +115,7 @@ class LiveStream:
         self.keypoints = keypoints
         self._kp_count: int | None = None  # keypoints per frame, while they are sent
         self.listeners: list[FrameListener] = []
+        self.outlets: list[FrameOutlet] = []
         self.hello: str | None = None
         self.seq = 0
         self.reps = RepetitionCounter(RepetitionSpec(direction="auto"))
@@ -151,6 +162,8 @@ class LiveStream:
                                reps=self.reps.count, json_too=self.broadcaster.wants_json,
                                with_keypoints=self._kp_count is not None, keypoints=kp)
         self.broadcaster.publish(encoded)
+        for outlet in self.outlets:
+            outlet.frame(encoded)
         live = LiveFrame(seq=self.seq, rotation=frame, raw=raw, filtered=filtered)
         for listener in list(self.listeners):
             listener(live)
@@ -169,6 +182,8 @@ class LiveStream:
                                    channels=ex.filtered.channels, filter=ex.filtered.filter_info(),
                                    nominal_rate_hz=self.nominal_rate_hz, keypoints=self.keypoints)
         self.broadcaster.announce(self.hello)
+        for outlet in self.outlets:
+            outlet.hello(self.hello)
 
     async def pump(self) -> None:
         """Process the ring's new frames forever (cancel the task to stop), yielding to the event

@@ -25,10 +25,11 @@ from service.store import Store
 
 if TYPE_CHECKING:  # access.py imports this module; these names are only types here
     from service.capture.supervisor import WorkerSupervisor
-    from service.server.access import KeyVerifier, Role, TicketBook
+    from service.server.access import KeyVerifier, Role
+    from service.server.bus import StreamBus, Tickets
     from service.server.sessions.recording import ActiveRecording
 
-__all__ = ["LIVE_STREAM", "Runtime", "RuntimeDep", "StoreKeys", "get_runtime"]
+__all__ = ["LIVE_STREAM", "Runtime", "RuntimeDep", "StoreKeys", "StreamTable", "get_runtime"]
 
 LIVE_STREAM = "live"  # the id of the service's own source
 
@@ -44,10 +45,32 @@ class StoreKeys:
         return None if record is None else record.role.value
 
 
+class StreamTable(dict[str, LiveStream]):
+    """The local live streams by id: a dict that tells ``bus`` (``StreamBus.attach``/``detach``)
+    when one is added or removed, so that other replicas see them (nothing with ``LocalBus``)."""
+
+    bus: StreamBus | None = None
+
+    def __setitem__(self, stream_id: str, stream: LiveStream) -> None:
+        old = self.get(stream_id)
+        super().__setitem__(stream_id, stream)
+        if self.bus is not None and old is not stream:
+            if old is not None:
+                self.bus.detach(stream_id, old)
+            self.bus.attach(stream_id, stream)
+
+    def __delitem__(self, stream_id: str) -> None:
+        old = self[stream_id]
+        super().__delitem__(stream_id)
+        if self.bus is not None:
+            self.bus.detach(stream_id, old)
+
+
 @dataclass
 class Runtime:
     """What the lifespan starts and the routes share: settings, store, keys, tickets, the live
-    streams (by id; ``LIVE_STREAM`` is the service's own source), active recordings (by session id).
+    streams (by id; ``LIVE_STREAM`` is the service's own source), active recordings (by session id),
+    and the ``bus`` that shares streams and tickets with other replicas (service/server/bus/).
     ``create_app`` builds it; the lifespan fills ``supervisor``, ``streams`` and ``tasks``.
     ``key_gate`` (built from ``keys``) is how keys are checked: never call ``keys`` directly."""
 
@@ -55,16 +78,18 @@ class Runtime:
     source: WorkerConfig
     store: Store
     keys: KeyVerifier
-    tickets: TicketBook
+    tickets: Tickets
+    bus: StreamBus
     recordings: dict[str, ActiveRecording] = field(default_factory=dict)
     supervisor: WorkerSupervisor | None = None
-    streams: dict[str, LiveStream] = field(default_factory=dict)
+    streams: StreamTable = field(default_factory=StreamTable)
     tasks: list[asyncio.Task[Any]] = field(default_factory=list)
     grants: Grants = field(default_factory=Grants)  # open sockets' grants (service.server.grants)
     key_gate: KeyGate[Role] = field(init=False)  # keys.verify_key behind a cache and a failure budget
 
     def __post_init__(self) -> None:
         self.key_gate = KeyGate(self.keys.verify_key)
+        self.streams.bus = self.bus
 
 
 def get_runtime(conn: HTTPConnection) -> Runtime:

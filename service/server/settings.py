@@ -16,6 +16,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from core.filters import FilterSpec
+from service.urls import redact_url
 
 __all__ = ["LOOPBACK_HOSTS", "Settings", "SettingsError", "add_arguments", "settings_from"]
 
@@ -48,6 +49,8 @@ class Settings:
     instance: str = "default"  # names the shared-memory ring
     preview: bool = False  # the server camera's image and 2D keypoints to the pages (opt-in)
     log_level: str = "info"
+    redis: str | None = None  # redis://host:port/db: share streams and tickets with other replicas
+    redis_prefix: str = "jointangles:"  # every Redis key and channel of this deployment starts so
     clinic_name: str | None = None  # printed at the top of the kiosk's report
     extra: Mapping[str, str] = field(default_factory=dict)
 
@@ -77,6 +80,18 @@ class Settings:
                                 "(--max-camera-streams)")
         object.__setattr__(self, "clinic_name", _clinic_name(self.clinic_name))
         self.filter_spec()  # validates filter and cutoff
+        self._check_redis()
+
+    def _check_redis(self) -> None:
+        if not self.redis:  # JOINTANGLES_REDIS= (empty) is no Redis
+            object.__setattr__(self, "redis", None)
+            return
+        scheme = urlsplit(self.redis).scheme
+        if scheme not in ("redis", "rediss", "unix"):
+            raise SettingsError(f"redis: expected a redis://, rediss:// or unix:// URL, got scheme "
+                                f"{scheme!r}")
+        if not self.redis_prefix:
+            raise SettingsError("redis_prefix: expected a non-empty prefix such as 'jointangles:'")
 
     def filter_spec(self) -> FilterSpec:
         try:
@@ -110,6 +125,8 @@ class Settings:
     def describe(self) -> str:
         d = asdict(self)
         d.pop("extra")
+        if d.get("redis"):
+            d["redis"] = redact_url(d["redis"])  # never print its password
         return "\n".join(f"{k} = {v}" for k, v in d.items())
 
 
@@ -166,6 +183,7 @@ _FIELDS: dict[str, type] = {
     "host": str, "port": int, "source": str, "estimator": str, "table": str, "filter": str,
     "cutoff_hz": float, "data_dir": Path, "no_auth": bool, "allowed_origins": tuple, "public_url": str,
     "max_camera_streams": int, "max_camera_pixels": int, "instance": str, "log_level": str, "preview": bool,
+    "redis": str, "redis_prefix": str,
     "clinic_name": str,
 }
 
@@ -192,6 +210,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                                           "read from its header (default 2073600: 1920x1080)")
     p.add_argument("--instance", help="names the shared-memory ring (one per service on a host)")
     p.add_argument("--log-level", help="uvicorn log level (default info)")
+    p.add_argument("--redis", help="redis://HOST:6379/0: share live streams and tickets with the other API "
+                                   "replicas through this Redis (default: none, all in process)")
+    p.add_argument("--redis-prefix", help="prefix of this deployment's Redis keys (default jointangles:)")
     p.add_argument("--preview", action="store_true", default=None,
                    help="send a preview of the server's own camera (MJPEG) and its 2D keypoints to "
                         "clinician/admin pages; off by default: no video leaves the worker")

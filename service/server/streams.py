@@ -14,19 +14,25 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from service.server.access import Access, requires, websocket_access
 from service.server.broadcast import CLOSE_TRY_AGAIN, websocket_send
+from service.server.bus import Watched
 from service.server.ingest.link import HubDep, IngestHub, get_hub
 from service.server.live import LiveStream
 from service.server.protocol import Format
 from service.server.runtime import LIVE_STREAM, Runtime, RuntimeDep
 from service.server.sessions.rules import is_preview, may_watch_session, may_watch_stream
 
+if TYPE_CHECKING:
+    from service.server.sessions.recording import ActiveRecording
+
 __all__ = ["router"]
+
+Viewed = LiveStream | Watched  # a stream held here, or another replica's relayed here
 
 router = APIRouter(tags=["streams"])
 _RECANCEL_S = 0.05  # a task that ran on after cancel() is cancelled again after this (``_stop``)
@@ -39,19 +45,32 @@ def _ingester(hub: IngestHub, stream_id: str) -> Access | None:
 
 
 @router.get("/api/streams")
-def streams(rt: RuntimeDep, hub: HubDep,
-            access: Annotated[Access, requires("read_streams")]) -> list[dict[str, Any]]:
+async def streams(rt: RuntimeDep, hub: HubDep,
+                  access: Annotated[Access, requires("read_streams")]) -> list[dict[str, Any]]:
     """What is live: id, frames so far, clients, rate, the hello of each; ``preview`` and
-    ``recordable`` (a clinician's preview is listed only for that clinician, and never recordable)."""
+    ``recordable`` (a clinician's preview is listed only for that clinician, and never recordable).
+    With ``--redis`` also the other replicas' streams (``replica`` names the one holding each;
+    this one's own ``live`` is ``live-<replica>`` there, and ``shared_id`` says so here)."""
     shown = []
     for sid, s in list(rt.streams.items()):
         owner = _ingester(hub, sid)
         if not may_watch_stream(access, owner):
             continue
         preview = is_preview(owner)
-        shown.append({"id": sid, "frames": s.frames_in, "clients": len(s.broadcaster.subscribers),
-                      "rate_hz": s.nominal_rate_hz, "ready": s.hello is not None,
-                      "preview": preview, "recordable": not preview})
+        entry: dict[str, Any] = {"id": sid, "frames": s.frames_in, "clients": len(s.broadcaster.subscribers),
+                                 "rate_hz": s.nominal_rate_hz, "ready": s.hello is not None,
+                                 "preview": preview, "recordable": not preview}
+        if rt.bus.shared:
+            entry |= {"replica": rt.bus.replica, "shared_id": rt.bus.shared_id(sid)}
+        shown.append(entry)
+    local = {rt.bus.shared_id(sid) for sid in rt.streams}
+    for remote in await rt.bus.remote_entries():
+        if remote.id in local or not may_watch_stream(access, remote.owner):
+            continue
+        preview = is_preview(remote.owner)
+        shown.append({"id": remote.id, "frames": remote.frames, "clients": remote.clients,
+                      "rate_hz": remote.rate_hz, "ready": remote.ready, "preview": preview,
+                      "recordable": False, "replica": remote.replica, "shared_id": remote.id})
     return shown
 
 
@@ -89,18 +108,37 @@ async def _serve_stream(rt: Runtime, websocket: WebSocket, stream_id: str | None
     if access is None:
         return
     active = None
+    relayed: Watched | None = None
+    stream: Viewed | None
     if session_id is not None:
         active = rt.recordings.get(session_id)
         stream = None if active is None else active.stream
         missing = f"session {session_id!r} is not recording"
     else:
-        stream = rt.streams.get(stream_id or "")
+        local_id = rt.bus.local_id(stream_id or "") or ""
+        stream = rt.streams.get(local_id)
         missing = f"no live stream {stream_id!r}"
-        if not may_watch_stream(access, _ingester(get_hub(websocket), stream_id or "")):
+        if stream is not None and not may_watch_stream(access, _ingester(get_hub(websocket), local_id)):
             stream = None  # another's preview: answered as a missing stream
+        elif stream is None and stream_id:
+            relayed = stream = await rt.bus.watch(stream_id)  # another replica's, relayed here
+            if relayed is not None and not may_watch_stream(access, relayed.owner):
+                stream = None
     if stream is None:
+        if relayed is not None:
+            rt.bus.release(relayed)
         await websocket.close(code=1008, reason=missing)
         return
+    try:
+        await _serve_granted(rt, websocket, access, stream, fmt, session_id, active)
+    finally:
+        if relayed is not None:
+            rt.bus.release(relayed)
+
+
+async def _serve_granted(rt: Runtime, websocket: WebSocket, access: Access, stream: Viewed, fmt: Format,
+                         session_id: str | None, active: ActiveRecording | None) -> None:
+    """Serve ``stream`` to a viewer whose access was granted, for as long as its grant holds."""
     ended: asyncio.Future[tuple[int, str]] = asyncio.get_running_loop().create_future()
 
     def end(code: int, reason: str) -> None:
@@ -124,7 +162,7 @@ async def _serve_stream(rt: Runtime, websocket: WebSocket, stream_id: str | None
         rt.grants.close(grant)
 
 
-async def _run_viewer(websocket: WebSocket, stream: LiveStream, fmt: Format,
+async def _run_viewer(websocket: WebSocket, stream: Viewed, fmt: Format,
                       ended: asyncio.Future[tuple[int, str]], session_id: str | None) -> None:
     """One viewer: hello, then frames, until it leaves, is too slow, the stream or its grant ends."""
     sub = stream.broadcaster.subscribe(fmt)
@@ -150,7 +188,7 @@ async def _run_viewer(websocket: WebSocket, stream: LiveStream, fmt: Format,
         await _stop(receiver)
 
 
-async def _send_end(websocket: WebSocket, stream: LiveStream, session_id: str | None,
+async def _send_end(websocket: WebSocket, stream: Viewed, session_id: str | None,
                     code: int, why: str) -> None:
     """The grant ended: an ``end`` message with the reason, then the close with ``code``."""
     doc = {"type": "end", "stream": stream.id, "reason": why}

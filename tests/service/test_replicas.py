@@ -3,20 +3,40 @@ tickets through Redis (service/server/bus/), each a real uvicorn on loopback."""
 
 from __future__ import annotations
 
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import closing
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import httpx
+import numpy as np
 import pytest
-from websockets.exceptions import InvalidStatus
-from websockets.sync.client import connect
+import redis
+from fastapi import FastAPI
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.frames import Close
+from websockets.sync.client import ClientConnection, connect
 
+from core.extractor import extract_batch
+from core.io.recording import load_recording
+from core.tables import load_table
 from service.__main__ import main
 from service.capture.supervisor import WorkerConfig
 from service.server.app import create_app
+from service.server.bus.redis_bus import HEARTBEAT_S, REGISTRY_TTL_S
+from service.server.protocol import decode_frame
 from service.server.settings import Settings
 from service.source_spec import NO_SOURCE, source_kind
-from service.store import SqliteStore
-from tests.service.serving import instance, running
+from service.store import Role, SqliteStore
+from tests.redis_fixtures import key_prefix, require_redis, throwaway_redis
+from tests.service.serving import bearer, free_port, instance, running, wait_for
 
 
 def test_source_none_is_an_api_replica_without_a_worker(tmp_path: Path) -> None:
@@ -43,3 +63,205 @@ def test_source_none_on_the_command_line(capsys: pytest.CaptureFixture[str]) -> 
     with pytest.raises(SystemExit):
         main(["run", "--source", "none"])
     assert "API-only replica" in capsys.readouterr().err
+
+
+# -- replicas sharing one Redis -------------------------------------------------------------------
+
+ROOT = Path(__file__).resolve().parents[2]
+SQUAT = ROOT / "examples" / "squat_soma.npz"
+NO_WORKER = WorkerConfig(source=NO_SOURCE)
+
+
+@pytest.fixture(scope="module")
+def redis_url() -> str:
+    return require_redis()
+
+
+@pytest.fixture
+def prefix(redis_url: str) -> Iterator[str]:
+    with key_prefix(redis_url) as p:
+        yield p
+
+
+@dataclass
+class Replica:
+    name: str  # its name in the registry (its instance)
+    app: FastAPI
+
+
+def replica(url: str, prefix: str, store: SqliteStore, *, source: WorkerConfig = NO_WORKER,
+            no_auth: bool = True) -> Replica:
+    """An app sharing streams and tickets through ``url`` under ``prefix``."""
+    name = instance()
+    settings = Settings(instance=name, no_auth=no_auth, redis=url, redis_prefix=prefix,
+                        source=NO_SOURCE if source.source == NO_SOURCE else "auto")
+    return Replica(name, create_app(settings=settings, store=store, source=source))
+
+
+def replay(speed: float = 1.0) -> WorkerConfig:
+    return WorkerConfig(source=f"replay:{SQUAT}", table="soma_gemx", replay_speed=speed, loop=True)
+
+
+Headers = dict[str, str] | None
+
+
+def listed(http: httpx.Client, stream_id: str, headers: Headers = None) -> dict[str, Any] | None:
+    for entry in http.get("/api/streams", headers=headers).json():
+        if entry["id"] == stream_id:
+            return dict(entry)
+    return None
+
+
+def wait_listed(http: httpx.Client, stream_id: str, headers: Headers = None) -> dict[str, Any]:
+    wait_for(lambda: (e := listed(http, stream_id, headers)) is not None and e["ready"], 60,
+             f"{stream_id} in {http.base_url}'s /api/streams")
+    entry = listed(http, stream_id, headers)
+    assert entry is not None
+    return entry
+
+
+def frames(ws: ClientConnection, n: int, timeout: float = 15) -> list[dict[str, Any]]:
+    return [decode_frame(ws.recv(timeout=timeout)) for _ in range(n)]
+
+
+def contiguous(seqs: list[int]) -> bool:
+    return seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
+def assert_angles_are_the_recordings(got: list[dict[str, Any]]) -> None:
+    table = load_table("soma_gemx")
+    rec = load_recording(SQUAT)
+    offline = extract_batch(table, rec.R, rec.t, segments=rec.segments, rest=rec.rest)
+    for f in got:
+        k = int(np.searchsorted(rec.t, f["t"]))
+        assert rec.t[k] == pytest.approx(f["t"])
+        np.testing.assert_allclose(np.asarray(f["angles"], dtype=float), offline.angles[k], atol=1e-3,
+                                   equal_nan=True)
+
+
+def test_a_stream_produced_on_a_is_watched_on_b_every_frame_in_order(tmp_path: Path, redis_url: str,
+                                                                     prefix: str) -> None:
+    with closing(SqliteStore(tmp_path / "a")) as store_a, closing(SqliteStore(tmp_path / "b")) as store_b:
+        a = replica(redis_url, prefix, store_a, source=replay())
+        b = replica(redis_url, prefix, store_b)
+        shared = f"live-{a.name}"
+        with running(a.app) as addr_a, running(b.app) as addr_b, \
+                httpx.Client(base_url=f"http://{addr_b}", timeout=30) as http_b:
+            entry = wait_listed(http_b, shared)
+            assert entry["replica"] == a.name and entry["recordable"] is False
+            assert listed(http_b, "live") is None  # B has no camera of its own
+            with connect(f"ws://{addr_b}/ws/streams/{shared}") as ws:
+                hello = json.loads(ws.recv(timeout=30))
+                got = frames(ws, 60)
+            assert hello["type"] == "hello" and hello["stream"] == shared
+            channels = [c.name for c in load_table("soma_gemx").channels]
+            assert [c["name"] for c in hello["channels"]] == channels
+            seqs = [f["seq"] for f in got]
+            assert contiguous(seqs), f"in order, none missing: {seqs}"
+            assert_angles_are_the_recordings(got)
+            with connect(f"ws://{addr_b}/ws/streams/{shared}?format=json") as ws:
+                assert json.loads(ws.recv(timeout=30))["type"] == "hello"
+                as_json = frames(ws, 40)
+            assert contiguous([f["seq"] for f in as_json])
+            assert_angles_are_the_recordings(as_json)  # JSON made here from the relayed msgpack
+            with connect(f"ws://{addr_a}/ws/streams/{shared}") as ws:  # A's own name for its live stream
+                assert json.loads(ws.recv(timeout=30))["stream"] == "live"
+            wait_for(lambda: b.app.state.runtime.bus.health()["relays"] == 0, 10, "B to stop relaying")
+
+
+def test_a_ticket_issued_by_a_opens_a_socket_on_b_once(tmp_path: Path, redis_url: str, prefix: str) -> None:
+    with closing(SqliteStore(tmp_path / "data")) as store:  # one database, as the replicas of a clinic share
+        key = store.create_api_key(name="clinician", role=Role.CLINICIAN)[1]
+        a = replica(redis_url, prefix, store, source=replay(), no_auth=False)
+        b = replica(redis_url, prefix, store, no_auth=False)
+        path = f"/ws/streams/live-{a.name}"
+        with running(a.app) as addr_a, running(b.app) as addr_b, \
+                httpx.Client(base_url=f"http://{addr_a}", timeout=30) as http_a, \
+                httpx.Client(base_url=f"http://{addr_b}", timeout=30) as http_b:
+            wait_listed(http_b, f"live-{a.name}", bearer(key))
+            ticket = http_a.post("/api/tickets", json={"path": path}, headers=bearer(key)).json()["ticket"]
+            ttl_ms = redis.Redis.from_url(redis_url).pttl(f"{prefix}ticket:{ticket}")
+            assert 0 < ttl_ms <= 30_000  # the ticket's 30 s, kept by Redis
+            with connect(f"ws://{addr_b}{path}?ticket={ticket}") as ws:
+                assert json.loads(ws.recv(timeout=30))["type"] == "hello"
+            for addr in (addr_b, addr_a):  # used up, on every replica
+                with pytest.raises(InvalidStatus):
+                    connect(f"ws://{addr}{path}?ticket={ticket}").close()
+            other = http_a.post("/api/tickets", json={"path": "/ws/live"},
+                                headers=bearer(key)).json()["ticket"]
+            with pytest.raises(InvalidStatus):  # bound to its path
+                connect(f"ws://{addr_b}{path}?ticket={other}").close()
+            with pytest.raises(InvalidStatus):
+                connect(f"ws://{addr_b}{path}").close()  # and nothing opens without one
+
+
+def test_a_killed_replicas_streams_leave_the_registry_within_the_ttl(tmp_path: Path, redis_url: str,
+                                                                      prefix: str) -> None:
+    name, port = instance(), free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JOINTANGLES_")}
+    cmd = [sys.executable, "-m", "service", "serve", "--port", str(port), "--no-auth", "--instance", name,
+           "--source", f"replay:{SQUAT}", "--table", "soma_gemx", "--data-dir", str(tmp_path / "a"),
+           "--redis", redis_url, "--redis-prefix", prefix, "--log-level", "warning"]
+    a = subprocess.Popen(cmd, cwd=ROOT, env=env, start_new_session=True, stdout=subprocess.DEVNULL)
+    try:
+        with closing(SqliteStore(tmp_path / "b")) as store_b:
+            b = replica(redis_url, prefix, store_b)
+            shared = f"live-{name}"
+            with running(b.app) as addr_b, httpx.Client(base_url=f"http://{addr_b}", timeout=30) as http_b:
+                wait_listed(http_b, shared)
+                with connect(f"ws://{addr_b}/ws/streams/{shared}") as ws:
+                    assert json.loads(ws.recv(timeout=30))["type"] == "hello"
+                    frames(ws, 10)
+                    os.killpg(a.pid, signal.SIGKILL)  # the replica and its capture worker, no goodbye
+                    killed = time.monotonic()
+                    wait_for(lambda: listed(http_b, shared) is None, REGISTRY_TTL_S + 10,
+                             f"{shared} to leave B's registry")
+                    gone_after = time.monotonic() - killed
+                    end = _until_closed(ws, timeout=REGISTRY_TTL_S + HEARTBEAT_S + 15)
+                assert gone_after <= REGISTRY_TTL_S + 10  # the TTL, and a loaded machine's slack
+                assert end.code == 1001 and "no longer live" in end.reason
+                assert http_b.get("/health").json()["status"] == "ok"
+    finally:
+        if a.poll() is None:
+            os.killpg(a.pid, signal.SIGKILL)
+        a.wait(10)
+        for stale in Path("/dev/shm").glob(f"jointangles-{name}*"):  # a killed replica leaves its ring
+            stale.unlink(missing_ok=True)
+
+
+def _until_closed(ws: ClientConnection, timeout: float) -> Close:
+    """Read until the server closes ``ws``; its close frame."""
+    deadline = time.monotonic() + timeout
+    with pytest.raises(ConnectionClosed) as closed:
+        while time.monotonic() < deadline:
+            ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+        raise AssertionError(f"not closed within {timeout} s")
+    assert closed.value.rcvd is not None, "closed without a close frame"
+    return closed.value.rcvd
+
+
+def test_a_redis_outage_is_a_gap_then_frames_again(tmp_path: Path, redis_url: str) -> None:
+    port = free_port()
+    url = f"redis://127.0.0.1:{port}"
+    with throwaway_redis(port) as server, closing(SqliteStore(tmp_path / "a")) as store_a, \
+            closing(SqliteStore(tmp_path / "b")) as store_b:
+        a = replica(url, "outage:", store_a, source=replay())
+        b = replica(url, "outage:", store_b)
+        shared = f"live-{a.name}"
+        with running(a.app) as addr_a, running(b.app) as addr_b, \
+                httpx.Client(base_url=f"http://{addr_b}", timeout=30) as http_b:
+            wait_listed(http_b, shared)
+            with connect(f"ws://{addr_b}/ws/streams/{shared}") as ws:
+                assert json.loads(ws.recv(timeout=30))["type"] == "hello"
+                before = frames(ws, 15)
+                server.kill()  # mid-stream
+                server.wait(10)
+                time.sleep(2.0)  # Redis is gone: no frames, and nothing crashes
+                assert http_b.get("/health").json()["status"] == "ok"
+                with throwaway_redis(port):  # back, empty
+                    after = frames(ws, 15, timeout=30)
+                    assert after[0]["seq"] > before[-1]["seq"] + 1, "a gap where Redis was down"
+                    assert [f["seq"] for f in after] == sorted(f["seq"] for f in after)
+                    assert wait_listed(http_b, shared)["replica"] == a.name  # registered again
+                    for addr in (addr_a, addr_b):
+                        assert httpx.get(f"http://{addr}/health", timeout=30).json()["status"] == "ok"

@@ -1,0 +1,404 @@
+"""``RedisBus``: live streams and tickets shared by API replicas through Redis (docs/scaling.md).
+
+Keys and channels, all under the deployment's prefix (``--redis-prefix``, default ``jointangles:``):
+
+- ``stream:<shared id>``: the registry entry of a live stream (JSON: replica, frames, clients,
+  rate, owner, hello), written by the replica that holds the stream every ``heartbeat_s`` with a
+  TTL of ``ttl_s``, so a dead replica's streams disappear within ``ttl_s``;
+- ``frames:<shared id>``: a pub/sub channel carrying each of the stream's frames once (msgpack),
+  its hellos and its end (service/server/bus/codec.py), whatever the number of viewers;
+- ``ticket:<token>``: a WebSocket ticket (service/server/bus/redis_tickets.py).
+
+One publisher task sends the frames of all local streams in pipelined batches, in order; one
+subscriber connection relays the channels of the remote streams that have viewers here into a
+local ``Broadcaster`` each. When Redis does not answer, frames are dropped (viewers see a gap),
+the registry and the subscriber retry with a backoff, and nothing else of the replica stops.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from collections import deque
+from typing import TYPE_CHECKING, Any
+
+import redis
+import redis.asyncio as aioredis
+from redis.asyncio.retry import Retry as AsyncRetry
+from redis.backoff import NoBackoff
+from redis.retry import Retry
+
+from service.server.broadcast import Broadcaster
+from service.server.bus.base import OwnerOf, StreamEntry, Tickets, Watched
+from service.server.bus.codec import END, FRAME, HELLO, frame_json, renamed_hello
+from service.server.bus.redis_tickets import RedisTickets, access_from, access_to
+from service.server.protocol import EncodedFrame
+from service.server.runtime import LIVE_STREAM
+
+if TYPE_CHECKING:
+    from service.server.access import Access
+    from service.server.live import LiveStream
+
+__all__ = ["HEARTBEAT_S", "REGISTRY_TTL_S", "RedisBus"]
+
+log = logging.getLogger("jointangles")
+
+REGISTRY_TTL_S = 5.0  # a registry entry lives this long without a heartbeat
+HEARTBEAT_S = 1.5  # how often a replica rewrites its entries
+OUTBOX_MAX = 20_000  # frames waiting for Redis (all streams); the oldest go first when it is full
+_BATCH = 500  # frames per pipelined round trip
+_POLL_S = 0.05  # the subscriber looks at its wanted channels at least this often
+_TIMEOUT_S = 2.0  # socket and connect timeout of every Redis call
+
+
+def _nobody(_: str) -> Access | None:
+    return None
+
+
+class _Outlet:
+    """A local stream's way to Redis (one of ``LiveStream.outlets``): each frame and hello once."""
+
+    def __init__(self, bus: RedisBus, shared_id: str) -> None:
+        self.bus = bus
+        self.shared_id = shared_id
+        self.channel = bus.channel(shared_id)
+
+    def frame(self, encoded: EncodedFrame) -> None:
+        self.bus.send(self.channel, FRAME + encoded.msgpack)
+
+    def hello(self, hello: str) -> None:
+        self.bus.send(self.channel, HELLO + renamed_hello(hello, self.shared_id).encode())
+
+
+class RedisBus:
+    """Streams and tickets shared through the Redis at ``url`` (see module docstring)."""
+
+    def __init__(self, url: str, *, prefix: str, replica: str, ttl_s: float = REGISTRY_TTL_S,
+                 heartbeat_s: float = HEARTBEAT_S) -> None:
+        if heartbeat_s >= ttl_s:
+            raise ValueError(f"heartbeat_s ({heartbeat_s}) must be below ttl_s ({ttl_s})")
+        self.url, self.prefix, self.replica = url, prefix, replica
+        self.ttl_s, self.heartbeat_s = ttl_s, heartbeat_s
+        sync = redis.Redis.from_url(url, socket_timeout=_TIMEOUT_S, socket_connect_timeout=_TIMEOUT_S,
+                                    retry=Retry(NoBackoff(), 0))
+        self._tickets = RedisTickets(sync, prefix=prefix)
+        self.tickets: Tickets = self._tickets
+        self.owner_of: OwnerOf = _nobody
+        self._client: aioredis.Redis | None = None  # made in start(): it belongs to the server's loop
+        self._streams: dict[str, LiveStream] = {}
+        self._outlets: dict[str, _Outlet] = {}  # by local stream id
+        self._withdrawn: set[str] = set()  # shared ids to delete at the next heartbeat
+        self._relays: dict[str, Watched] = {}  # remote streams with viewers here, by shared id
+        self._missing_since: dict[str, float] = {}
+        self._outbox: deque[tuple[str, bytes]] = deque(maxlen=OUTBOX_MAX)
+        self._wake, self._beat, self._resubscribe = asyncio.Event(), asyncio.Event(), asyncio.Event()
+        self._tasks: list[asyncio.Task[None]] = []
+        self._down: dict[str, str] = {}  # part (publish, registry, relay) -> what failed
+        self.published = self.dropped = self.relayed = 0
+
+    # -- the StreamBus interface ---------------------------------------------------------------
+
+    @property
+    def shared(self) -> bool:
+        return True
+
+    async def start(self, streams: dict[str, LiveStream]) -> None:
+        self._client = aioredis.Redis.from_url(self.url, socket_timeout=_TIMEOUT_S,
+                                               socket_connect_timeout=_TIMEOUT_S,
+                                               retry=AsyncRetry(NoBackoff(), 0))
+        self._streams = streams
+        for sid, stream in list(streams.items()):
+            self.attach(sid, stream)
+        try:
+            await self._client.ping()
+        except (redis.RedisError, OSError) as exc:  # serve anyway; the loops retry
+            self._failed("registry", exc)
+        for name, loop in (("publish", self._publish_loop), ("registry", self._heartbeat_loop),
+                           ("relay", self._relay_loop)):
+            self._tasks.append(asyncio.create_task(loop(), name=f"redis {name}"))
+
+    async def close(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        self._tasks.clear()
+        if self._client is not None:
+            gone = [self._key(self.shared_id(sid)) for sid in self._outlets]
+            with contextlib.suppress(redis.RedisError, OSError, TimeoutError):
+                if gone:  # this replica's streams leave the registry now, not at their TTL
+                    await asyncio.wait_for(self._client.delete(*gone), timeout=1.0)
+            with contextlib.suppress(redis.RedisError, OSError):
+                await self._client.aclose()
+        self._tickets.client.close()
+
+    def attach(self, stream_id: str, stream: LiveStream) -> None:
+        if stream_id in self._outlets:
+            return
+        outlet = _Outlet(self, self.shared_id(stream_id))
+        self._outlets[stream_id] = outlet
+        stream.outlets.append(outlet)
+        if stream.hello is not None:
+            outlet.hello(stream.hello)
+        self._withdrawn.discard(outlet.shared_id)
+        self._beat.set()  # listed at once, not at the next heartbeat
+
+    def detach(self, stream_id: str, stream: LiveStream) -> None:
+        outlet = self._outlets.pop(stream_id, None)
+        if outlet is None:
+            return
+        if outlet in stream.outlets:
+            stream.outlets.remove(outlet)
+        self.send(outlet.channel, END + f"stream {outlet.shared_id!r} ended".encode())
+        self._withdrawn.add(outlet.shared_id)
+        self._beat.set()
+
+    def shared_id(self, stream_id: str) -> str:
+        return f"{LIVE_STREAM}-{self.replica}" if stream_id == LIVE_STREAM else stream_id
+
+    def local_id(self, shared_id: str) -> str | None:
+        return LIVE_STREAM if shared_id == self.shared_id(LIVE_STREAM) else shared_id
+
+    async def remote_entries(self) -> list[StreamEntry]:
+        if self._client is None:
+            return []
+        try:
+            keys = [k async for k in self._client.scan_iter(match=self._key("*"), count=500)]
+            raws = await self._client.mget(keys) if keys else []
+        except (redis.RedisError, OSError) as exc:
+            self._failed("registry", exc)
+            return []
+        entries = [_entry(raw) for raw in raws if raw is not None]
+        return sorted((e for e in entries if e is not None and e.replica != self.replica), key=lambda e: e.id)
+
+    async def watch(self, shared_id: str) -> Watched | None:
+        watched = self._relays.get(shared_id)
+        if watched is None:
+            entry = await self._lookup(shared_id)
+            if entry is None or entry.replica == self.replica:
+                return None
+            watched = self._relays.get(shared_id)  # another viewer may have started it meanwhile
+            if watched is None:
+                watched = Watched(id=shared_id, owner=entry.owner, hello=entry.hello,
+                                  broadcaster=Broadcaster())
+                self._relays[shared_id] = watched
+                self._resubscribe.set()
+        watched.viewers += 1
+        return watched
+
+    def release(self, watched: Watched) -> None:
+        watched.viewers -= 1
+        if watched.viewers <= 0 and self._relays.get(watched.id) is watched:
+            del self._relays[watched.id]
+            self._missing_since.pop(watched.id, None)
+            self._resubscribe.set()
+
+    def health(self) -> dict[str, Any]:
+        return {"kind": "redis", "replica": self.replica, "up": not self._down, "down": dict(self._down),
+                "published": self.published, "dropped": self.dropped, "relayed": self.relayed,
+                "relays": len(self._relays), "outbox": len(self._outbox)}
+
+    # -- names -----------------------------------------------------------------------------------
+
+    def channel(self, shared_id: str) -> str:
+        return f"{self.prefix}frames:{shared_id}"
+
+    def _key(self, shared_id: str) -> str:
+        return f"{self.prefix}stream:{shared_id}"
+
+    # -- publishing ------------------------------------------------------------------------------
+
+    def send(self, channel: str, message: bytes) -> None:
+        """Queue ``message`` for ``channel`` (never waits; the oldest is dropped when full)."""
+        if len(self._outbox) == self._outbox.maxlen:
+            self.dropped += 1
+        self._outbox.append((channel, message))
+        self._wake.set()
+
+    async def _publish_loop(self) -> None:
+        assert self._client is not None
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            while self._outbox:
+                batch = [self._outbox.popleft() for _ in range(min(len(self._outbox), _BATCH))]
+                pipe = self._client.pipeline(transaction=False)
+                for channel, message in batch:
+                    pipe.publish(channel, message)
+                try:
+                    await pipe.execute()
+                except (redis.RedisError, OSError) as exc:
+                    self.dropped += len(batch) + len(self._outbox)  # a gap, not a backlog
+                    self._outbox.clear()
+                    self._failed("publish", exc)
+                    await asyncio.sleep(0.5)
+                    continue
+                self.published += len(batch)
+                self._recovered("publish")
+
+    # -- the registry ----------------------------------------------------------------------------
+
+    async def _heartbeat_loop(self) -> None:
+        while True:
+            try:
+                await self._beat_once()
+                self._recovered("registry")
+            except (redis.RedisError, OSError) as exc:
+                self._failed("registry", exc)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._beat.wait(), timeout=self.heartbeat_s)
+            self._beat.clear()
+
+    async def _beat_once(self) -> None:
+        """Write this replica's entries, delete the withdrawn ones, look up the relayed ones."""
+        assert self._client is not None
+        for sid, stream in list(self._streams.items()):
+            self.attach(sid, stream)  # one the table's hook did not see (never expected)
+        withdrawn, self._withdrawn = self._withdrawn, set()
+        relayed = list(self._relays)
+        pipe = self._client.pipeline(transaction=False)
+        for shared_id in withdrawn:
+            pipe.delete(self._key(shared_id))
+        ttl_ms = int(self.ttl_s * 1000)
+        for sid, stream in list(self._streams.items()):
+            shared_id = self.shared_id(sid)
+            pipe.set(self._key(shared_id), json.dumps(self._entry_of(sid, stream)), px=ttl_ms)
+        for shared_id in relayed:
+            pipe.exists(self._key(shared_id))
+        try:
+            results = await pipe.execute()
+        except BaseException:
+            self._withdrawn |= withdrawn - {self.shared_id(s) for s in self._streams}
+            raise
+        self._check_relays(relayed, results[len(results) - len(relayed):])
+
+    def _entry_of(self, sid: str, stream: LiveStream) -> dict[str, Any]:
+        shared_id = self.shared_id(sid)
+        return {"id": shared_id, "replica": self.replica, "frames": stream.frames_in,
+                "clients": len(stream.broadcaster.subscribers), "rate_hz": stream.nominal_rate_hz,
+                "ready": stream.hello is not None, "owner": access_to(self.owner_of(sid)),
+                "hello": None if stream.hello is None else renamed_hello(stream.hello, shared_id)}
+
+    def _check_relays(self, relayed: list[str], exists: list[Any]) -> None:
+        """End the relays whose entry has been missing for the TTL: their replica is gone. (A Redis
+        restart loses every entry until the next heartbeat, so one missing look is not enough.)"""
+        now = time.monotonic()
+        for shared_id, found in zip(relayed, exists, strict=True):
+            if found:
+                self._missing_since.pop(shared_id, None)
+                continue
+            since = self._missing_since.setdefault(shared_id, now)
+            if now - since >= self.ttl_s:
+                self._end_relay(shared_id, f"stream {shared_id!r} is no longer live (its replica stopped)")
+
+    async def _lookup(self, shared_id: str) -> StreamEntry | None:
+        if self._client is None:
+            return None
+        try:
+            raw = await self._client.get(self._key(shared_id))
+        except (redis.RedisError, OSError) as exc:
+            self._failed("registry", exc)
+            return None
+        return None if raw is None else _entry(raw)
+
+    # -- relaying --------------------------------------------------------------------------------
+
+    async def _relay_loop(self) -> None:
+        """Keep one subscription to the channels of the relayed streams and deliver their messages."""
+        assert self._client is not None
+        pubsub: Any = None
+        subscribed: set[str] = set()
+        backoff = 0.2
+        while True:
+            try:
+                wanted = {self.channel(s) for s in self._relays}
+                if not wanted:
+                    if pubsub is not None:
+                        await pubsub.aclose()
+                        pubsub, subscribed = None, set()
+                    self._resubscribe.clear()
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._resubscribe.wait(), timeout=1.0)
+                    continue
+                if pubsub is None:
+                    pubsub, subscribed = self._client.pubsub(ignore_subscribe_messages=True), set()
+                if wanted - subscribed:
+                    await pubsub.subscribe(*(wanted - subscribed))
+                if subscribed - wanted:
+                    await pubsub.unsubscribe(*(subscribed - wanted))
+                subscribed = wanted
+                self._resubscribe.clear()
+                for _ in range(_BATCH):  # then look at the wanted channels again
+                    message = await pubsub.get_message(ignore_subscribe_messages=True, timeout=_POLL_S)
+                    if message is None or self._resubscribe.is_set():
+                        if message is not None:
+                            self._deliver(message)
+                        break
+                    self._deliver(message)
+                self._recovered("relay")
+                backoff = 0.2
+            except (redis.RedisError, OSError) as exc:
+                self._failed("relay", exc)
+                if pubsub is not None:
+                    with contextlib.suppress(Exception):
+                        await pubsub.aclose()
+                pubsub, subscribed = None, set()
+                await asyncio.sleep(backoff)
+                backoff = min(backoff * 2, 2.0)
+
+    def _deliver(self, message: dict[str, Any]) -> None:
+        if message.get("type") != "message":
+            return
+        channel = message["channel"].decode() if isinstance(message["channel"], bytes) else message["channel"]
+        watched = self._relays.get(channel[len(self.channel("")):])
+        data = message["data"]
+        if watched is None or not isinstance(data, bytes) or not data:
+            return
+        tag, body = data[:1], data[1:]
+        if tag == FRAME:
+            self.relayed += 1
+            watched.frames_in += 1
+            text = frame_json(body) if watched.broadcaster.wants_json else None
+            watched.broadcaster.publish(EncodedFrame(msgpack=body, json=text))
+        elif tag == HELLO:
+            watched.hello = body.decode()
+            watched.broadcaster.announce(watched.hello)
+        elif tag == END:
+            self._end_relay(watched.id, body.decode(errors="replace"))
+
+    def _end_relay(self, shared_id: str, reason: str) -> None:
+        """The remote stream ended: its viewers here get an ``end`` and are closed (1001)."""
+        watched = self._relays.pop(shared_id, None)
+        self._missing_since.pop(shared_id, None)
+        if watched is None:
+            return
+        watched.broadcaster.announce(json.dumps({"type": "end", "stream": shared_id, "reason": reason}))
+        watched.broadcaster.end(reason)
+        self._resubscribe.set()
+
+    # -- state -----------------------------------------------------------------------------------
+
+    def _failed(self, part: str, exc: BaseException) -> None:
+        if part not in self._down:
+            log.warning("redis %s: %s (%s); retrying, streams of other replicas pause meanwhile",
+                        part, type(exc).__name__, exc)
+        self._down[part] = type(exc).__name__
+
+    def _recovered(self, part: str) -> None:
+        if self._down.pop(part, None) is not None:
+            log.warning("redis %s: answering again", part)
+
+
+def _entry(raw: bytes | str) -> StreamEntry | None:
+    """A registry entry as written by ``RedisBus._entry_of``; None for anything else."""
+    try:
+        doc = json.loads(raw)
+        return StreamEntry(id=str(doc["id"]), replica=str(doc["replica"]), frames=int(doc["frames"]),
+                           clients=int(doc["clients"]), rate_hz=doc.get("rate_hz"), ready=bool(doc["ready"]),
+                           owner=access_from(doc.get("owner")), hello=doc.get("hello"))
+    except (ValueError, KeyError, TypeError):
+        return None
