@@ -38,6 +38,7 @@ from service.capture.estimators import DEFAULT_ESTIMATOR, EstimatorError, create
 from service.logs import install_redaction, redact_text
 from service.server.settings import ENV_PREFIX, Settings, SettingsError, add_arguments, settings_from
 from service.source_spec import NO_SOURCE, is_live
+from service.store.base import StoreError
 
 COMMANDS = ("serve", "keys", "run", "process")
 
@@ -54,6 +55,8 @@ def parser() -> argparse.ArgumentParser:
     keys.add_argument("--role", choices=("admin", "clinician", "device"), default="clinician")
     keys.add_argument("--name", default="", help="what the key is for (e.g. 'kiosk 2', 'Dr A')")
     keys.add_argument("--data-dir", type=Path, help="default: JOINTANGLES_DATA_DIR or ./data")
+    keys.add_argument("--database", help="the server's --database (postgresql://...); default: "
+                                         "JOINTANGLES_DATABASE, else SQLite in the data directory")
     run = sub.add_parser("run", help="live: worker process -> ring -> angles on the console")
     run.add_argument("--source", default="demo", type=_console_source,
                      help="'demo' (bundled clip), a camera index or /dev/video*, a file, an rtsp/http "
@@ -145,7 +148,7 @@ def _serve(args: argparse.Namespace) -> None:
 
     from service.capture.worker import WorkerConfig
     from service.server.app import create_app
-    from service.store import SqliteStore
+    from service.store.backends import open_store
 
     settings = settings_from(args)
     if args.check_config:
@@ -160,7 +163,7 @@ def _serve(args: argparse.Namespace) -> None:
     print(redact_text(started), flush=True)  # a source URL's password never reaches the console
     if settings.preview:
         print("preview on: clinician/admin pages may watch the camera (GET /api/preview.mjpg)", flush=True)
-    store = SqliteStore(settings.data_dir)
+    store = open_store(data_dir=settings.data_dir, database=settings.database)
     try:
         _first_key(store, settings)
         app = create_app(settings=settings, store=store, source=config)
@@ -193,8 +196,9 @@ def _first_key(store: object, settings: Settings) -> None:
     ``<data dir>/first-admin-key.txt`` (mode 0600); print the file's path, never the key (stdout
     ends up in journald and CI logs)."""
     from service.store import Role, SqliteStore
+    from service.store.postgres import PostgresStore
 
-    assert isinstance(store, SqliteStore)
+    assert isinstance(store, SqliteStore | PostgresStore)
     if settings.no_auth or store.list_api_keys():
         return
     record, key = store.create_api_key(name="first admin (created at first start)", role=Role.ADMIN)
@@ -249,12 +253,14 @@ def _listen(host: str, port: int) -> socket.socket:
 
 
 def _keys(args: argparse.Namespace) -> None:
-    from service.store import Role, SqliteStore
+    from service.store import Role
+    from service.store.backends import open_store
 
-    # only the data directory: the other settings (a container's host 0.0.0.0 without a public
-    # URL, say) are the server's business, not the key command's
+    # only the data directory and the database: the other settings (a container's host 0.0.0.0
+    # without a public URL, say) are the server's business, not the key command's
     data_dir = args.data_dir or Path(os.environ.get(f"{ENV_PREFIX}DATA_DIR", str(Settings().data_dir)))
-    store = SqliteStore(data_dir)
+    database = args.database or os.environ.get(f"{ENV_PREFIX}DATABASE", "").strip() or None
+    store = open_store(data_dir=data_dir, database=database)
     try:
         if args.action == "create":
             record, key = store.create_api_key(name=args.name, role=Role(args.role))
@@ -286,7 +292,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             _process(args)
         elif args.command == "run":
             _run(args)
-    except (SchemaError, RecordingError, EstimatorError, SettingsError, ValueError, OSError) as exc:
+    except (SchemaError, RecordingError, EstimatorError, SettingsError, StoreError, ValueError,
+            OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return 0

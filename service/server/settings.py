@@ -49,6 +49,7 @@ class Settings:
     instance: str = "default"  # names the shared-memory ring
     preview: bool = False  # the server camera's image and 2D keypoints to the pages (opt-in)
     log_level: str = "info"
+    database: str | None = None  # postgresql://...: the session store on PostgreSQL (default: SQLite)
     redis: str | None = None  # redis://host:port/db: share streams and tickets with other replicas
     redis_prefix: str = "jointangles:"  # every Redis key and channel of this deployment starts so
     clinic_name: str | None = None  # printed at the top of the kiosk's report
@@ -80,6 +81,7 @@ class Settings:
                                 "(--max-camera-streams)")
         object.__setattr__(self, "clinic_name", _clinic_name(self.clinic_name))
         self.filter_spec()  # validates filter and cutoff
+        self._check_database()
         self._check_redis()
 
     def _check_redis(self) -> None:
@@ -92,6 +94,15 @@ class Settings:
                                 f"{scheme!r}")
         if not self.redis_prefix:
             raise SettingsError("redis_prefix: expected a non-empty prefix such as 'jointangles:'")
+
+    def _check_database(self) -> None:
+        if not self.database:  # JOINTANGLES_DATABASE= (empty) is the default: SQLite in data_dir
+            object.__setattr__(self, "database", None)
+            return
+        if not self.database.strip().lower().startswith(("postgresql://", "postgres://")):
+            scheme = self.database.split("://", 1)[0] if "://" in self.database else "no scheme"
+            raise SettingsError(f"database: expected a postgresql://[user[:password]@]host[:port]/dbname "
+                                f"URL (or none: SQLite in the data directory), got {scheme!r}")
 
     def filter_spec(self) -> FilterSpec:
         try:
@@ -125,6 +136,8 @@ class Settings:
     def describe(self) -> str:
         d = asdict(self)
         d.pop("extra")
+        if d.get("database"):
+            d["database"] = redact_url(d["database"])  # never print its password
         if d.get("redis"):
             d["redis"] = redact_url(d["redis"])  # never print its password
         return "\n".join(f"{k} = {v}" for k, v in d.items())
@@ -183,6 +196,7 @@ _FIELDS: dict[str, type] = {
     "host": str, "port": int, "source": str, "estimator": str, "table": str, "filter": str,
     "cutoff_hz": float, "data_dir": Path, "no_auth": bool, "allowed_origins": tuple, "public_url": str,
     "max_camera_streams": int, "max_camera_pixels": int, "instance": str, "log_level": str, "preview": bool,
+    "database": str,
     "redis": str, "redis_prefix": str,
     "clinic_name": str,
 }
@@ -210,6 +224,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                                           "read from its header (default 2073600: 1920x1080)")
     p.add_argument("--instance", help="names the shared-memory ring (one per service on a host)")
     p.add_argument("--log-level", help="uvicorn log level (default info)")
+    p.add_argument("--database", help="postgresql://USER@HOST:5432/DB: the session store on PostgreSQL, "
+                                      "shared by API replicas (default: SQLite in the data directory)")
     p.add_argument("--redis", help="redis://HOST:6379/0: share live streams and tickets with the other API "
                                    "replicas through this Redis (default: none, all in process)")
     p.add_argument("--redis-prefix", help="prefix of this deployment's Redis keys (default jointangles:)")

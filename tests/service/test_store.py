@@ -787,3 +787,34 @@ def test_provenance_records_the_exact_table_and_software() -> None:
 def test_public_names_are_exported() -> None:
     for name in service.store.__all__:
         assert hasattr(service.store, name), name
+
+
+# -- which store a process opens: --database / JOINTANGLES_DATABASE ----------------------------
+
+def test_the_keys_command_reaches_the_store_the_server_opens(make_store: Any, backend: str, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str],
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    from service.__main__ import main
+    from service.server.settings import settings_from
+    from service.store.backends import open_store
+
+    server_store = make_store()  # creates the schema (PostgreSQL) and the data directory
+    data_dir = server_store.data_dir
+    database = server_store.conninfo if isinstance(server_store, PostgresStore) else None
+    monkeypatch.delenv("JOINTANGLES_DATABASE", raising=False)
+    where = ["--data-dir", str(data_dir), *(["--database", database] if database else [])]
+    assert main(["keys", "create", "--role", "clinician", "--name", "Dr A", *where]) == 0
+    key = capsys.readouterr().out.strip().splitlines()[-1]
+    settings = settings_from(env={"JOINTANGLES_DATA_DIR": str(data_dir),
+                                  "JOINTANGLES_DATABASE": database or ""})
+    assert settings.database == database
+    with open_store(data_dir=settings.data_dir, database=settings.database) as opened:
+        assert type(opened) is type(server_store)
+        verified = opened.verify_api_key(key)
+        assert verified is not None and verified.name == "Dr A"
+    if database:  # the environment variable alone reaches it too
+        monkeypatch.setenv("JOINTANGLES_DATABASE", database)
+        assert main(["keys", "list", "--data-dir", str(data_dir)]) == 0
+        assert "Dr A" in capsys.readouterr().out
+        assert main(["keys", "list", "--data-dir", str(data_dir), "--database", "mysql://x"]) == 2
+        assert "expected a postgresql:// URL" in capsys.readouterr().err
