@@ -24,15 +24,16 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.frames import Close
 from websockets.sync.client import ClientConnection, connect
 
-from core.extractor import extract_batch
+from core.extractor import AngleFrame, extract_batch
 from core.io.recording import load_recording
 from core.tables import load_table
 from service.__main__ import main
 from service.capture.supervisor import WorkerConfig
 from service.server.app import create_app
+from service.server.bus.codec import frame_json, renamed_hello
 from service.server.bus.redis_bus import HEARTBEAT_S, REGISTRY_TTL_S
-from service.server.protocol import decode_frame
-from service.server.settings import Settings
+from service.server.protocol import decode_frame, encode_frame
+from service.server.settings import Settings, SettingsError
 from service.source_spec import NO_SOURCE, source_kind
 from service.store import Role, SqliteStore
 from tests.redis_fixtures import key_prefix, require_redis, throwaway_redis
@@ -258,6 +259,8 @@ def test_a_redis_outage_is_a_gap_then_frames_again(tmp_path: Path, redis_url: st
                 server.wait(10)
                 time.sleep(2.0)  # Redis is gone: no frames, and nothing crashes
                 assert http_b.get("/health").json()["status"] == "ok"
+                refused = http_b.post("/api/tickets", json={"path": f"/ws/streams/{shared}"})
+                assert refused.status_code == 503 and "Redis" in refused.json()["detail"]
                 with throwaway_redis(port):  # back, empty
                     after = frames(ws, 15, timeout=30)
                     assert after[0]["seq"] > before[-1]["seq"] + 1, "a gap where Redis was down"
@@ -265,3 +268,64 @@ def test_a_redis_outage_is_a_gap_then_frames_again(tmp_path: Path, redis_url: st
                     assert wait_listed(http_b, shared)["replica"] == a.name  # registered again
                     for addr in (addr_a, addr_b):
                         assert httpx.get(f"http://{addr}/health", timeout=30).json()["status"] == "ok"
+
+
+# -- the pieces, one by one ---------------------------------------------------------------------
+
+
+def test_redis_settings_are_checked_and_never_print_a_password() -> None:
+    assert Settings().redis is None and Settings(redis="").redis is None  # off by default
+    with pytest.raises(SettingsError, match="redis: expected a redis://"):
+        Settings(redis="http://127.0.0.1:6379")
+    with pytest.raises(SettingsError, match="redis_prefix"):
+        Settings(redis="redis://127.0.0.1:6379", redis_prefix="")
+    shown = Settings(redis="redis://:s3cret@cache.internal:6379/0").describe()
+    assert "s3cret" not in shown and "cache.internal" in shown
+
+
+def test_a_relayed_frames_json_is_the_producers() -> None:
+    """The JSON a replica makes from a relayed msgpack frame matches the producer's own JSON."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        angles = rng.uniform(-170, 170, size=12)
+        angles[rng.integers(0, 12)] = np.nan
+        frame = AngleFrame(t=float(rng.uniform(0, 100)), angles=angles, valid=True, reason=None,
+                           implausible=())
+        kp = rng.uniform(0, 640, size=(5, 3))
+        encoded = encode_frame(frame, seq=3, sent_ms=1_700_000_000_000, age_ms=None, json_too=True,
+                               reps=2, with_keypoints=True, keypoints=kp)
+        assert encoded.json is not None
+        mine, theirs = json.loads(frame_json(encoded.msgpack)), json.loads(encoded.json)
+        assert mine.keys() == theirs.keys()
+        for name in ("type", "seq", "t", "sent_ms", "age_ms", "valid", "reason", "reps", "implausible"):
+            assert mine[name] == theirs[name], name
+        for name, tol in (("angles", 1e-3), ("kp", 1e-3 * 640)):  # float32 on the wire
+            np.testing.assert_allclose(np.array(mine[name], dtype=float), np.array(theirs[name], dtype=float),
+                                       atol=tol, equal_nan=True)
+
+
+def test_a_hello_is_renamed_for_other_replicas() -> None:
+    hello = json.dumps({"type": "hello", "stream": "live", "channels": []})
+    assert json.loads(renamed_hello(hello, "live-a"))["stream"] == "live-a"
+    assert renamed_hello(hello, "live") == hello
+
+
+def test_the_compose_file_runs_api_replicas_behind_nginx_without_sticky_sessions() -> None:
+    yaml = pytest.importorskip("yaml")
+    compose = yaml.safe_load((ROOT / "deploy" / "compose.yaml").read_text())
+    services = compose["services"]
+    assert {"nginx", "api-1", "api-2", "postgres", "redis"} <= set(services)
+    for name in ("api-1", "api-2"):
+        api = services[name]
+        assert api["command"][-2:] == ["--source", "none"]
+        env = api["environment"]
+        assert env["JOINTANGLES_REDIS"].startswith("redis://redis:")
+        assert env["JOINTANGLES_DATABASE"].startswith("postgresql://")
+        assert env["JOINTANGLES_INSTANCE"] == name  # distinct names in the registry
+        assert set(api["depends_on"]) == {"postgres", "redis"} and "healthcheck" in api
+    assert all("healthcheck" in services[s] for s in ("nginx", "postgres", "redis"))
+    nginx = (ROOT / "deploy" / "nginx-scaled.conf").read_text()
+    assert "server api-1:8000" in nginx and "server api-2:8000" in nginx
+    assert "proxy_set_header Upgrade           $http_upgrade;" in nginx
+    code = "\n".join(line.split("#")[0] for line in nginx.splitlines())
+    assert not any(word in code for word in ("ip_hash", "sticky", "hash $")), "no sticky sessions"
