@@ -1,0 +1,246 @@
+"""Cross-replica vs same-replica delivery: what the Redis hop adds to a viewer's latency.
+
+    .venv/bin/python bench/replicas.py [--streams 50] [--rate 30] [--seconds 20] [--warmup 5]
+                                       [--server-core 0] [--client-core 1]
+
+In one run, on this machine:
+
+1. a throwaway ``redis-server`` (no persistence) and two replicas, ``python -m service serve
+   --source none --no-auth --redis ...`` (A and B, each its own data directory), all three
+   pinned to ``--server-core``;
+2. this process, pinned to ``--client-core``, opens ``--streams`` rotation ingest connections to
+   A (``/ws/ingest``, the squat recording's SOMA rotations, looping), each sending ``--rate``
+   frames a second on an absolute schedule, and for every stream one viewer on A (same replica)
+   and one on B (``/ws/streams/<id>`` relayed through Redis);
+3. after ``--warmup`` s it records, for ``--seconds`` s, each frame's receive wall time minus the
+   ``sent_ms`` that A stamped when it encoded the frame (same machine, same clock; ``sent_ms`` is
+   whole milliseconds, truncated: both paths read up to 1 ms high alike).
+
+Reported: p50/p99 latency of each path over all frames received, the per-frame difference
+(cross minus same, paired by stream and seq: the Redis hop and B's relay, which is what a
+viewer on another replica pays), the ratio of the p99s, frames delivered on each path, and the
+CPU (fraction of one core, utime + stime from /proc) of A, B and Redis over the window, plus
+the load average (the machine may be shared: compare the two paths of one run, not runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import msgpack
+import numpy as np
+from websockets.asyncio.client import ClientConnection, connect
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from core.io.recording import load_recording  # noqa: E402
+
+SQUAT = ROOT / "examples" / "squat_soma.npz"
+REC = load_recording(SQUAT)
+R32 = REC.R.astype("<f4")
+HELLO = {"type": "hello", "protocol": 1, "kind": "rotations", "skeleton": "soma", "table": "soma_gemx",
+         "segments": list(REC.segments), "rest": np.asarray(REC.rest).tolist(), "up": None,
+         "estimator": "bench-replicas"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def cpu_s(pid: int) -> float:
+    """utime + stime of ``pid`` (all its threads), seconds."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@contextmanager
+def servers(core: int, streams: int) -> Iterator[tuple[str, str, dict[str, int]]]:
+    """Redis and replicas A and B pinned to ``core``: (A's address, B's address, pids by name)."""
+    redis_port, port_a, port_b = free_port(), free_port(), free_port()
+    url = f"redis://127.0.0.1:{redis_port}"
+    pin = ["taskset", "-c", str(core)]
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JOINTANGLES_")}
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            procs["redis"] = subprocess.Popen([*pin, shutil.which("redis-server") or "redis-server", "--port",
+                                               str(redis_port), "--bind", "127.0.0.1", "--save", "",
+                                               "--appendonly", "no"], stdout=subprocess.DEVNULL)
+            for name, port in (("A", port_a), ("B", port_b)):
+                procs[name] = subprocess.Popen(
+                    [*pin, sys.executable, "-m", "service", "serve", "--port", str(port), "--no-auth",
+                     "--source", "none", "--redis", url, "--redis-prefix", "bench:", "--instance",
+                     f"bench{name}{os.getpid()}", "--data-dir", f"{tmp}/{name}", "--log-level", "warning",
+                     "--max-camera-streams", "0"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
+            for port in (port_a, port_b):
+                _wait_health(f"http://127.0.0.1:{port}")
+            yield f"127.0.0.1:{port_a}", f"127.0.0.1:{port_b}", {n: p.pid for n, p in procs.items()}
+        finally:
+            for proc in procs.values():
+                proc.terminate()
+            for proc in procs.values():
+                try:
+                    proc.wait(15)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+
+
+def _wait_health(base: str, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"{base}/health", timeout=5).json()["status"] == "ok":
+                return
+        except (httpx.HTTPError, ValueError, KeyError):
+            pass
+        time.sleep(0.2)
+    raise RuntimeError(f"{base} did not become healthy")
+
+
+@dataclass
+class Run:
+    rate: float
+    window: tuple[float, float] = (0.0, 0.0)  # wall ms
+    received: dict[str, dict[tuple[int, int], float]] = field(
+        default_factory=lambda: {"same": {}, "cross": {}})  # path -> (stream, seq) -> latency ms
+    refused: int = 0
+    sent: int = 0
+    closed: dict[str, list[int | None]] = field(default_factory=lambda: {"same": [], "cross": []})
+
+
+async def ingest(addr: str, i: int, run: Run, stop: asyncio.Event) -> None:
+    """Stream ``i``: a rotation ingest connection sending ``run.rate`` frames a second."""
+    async with connect(f"ws://{addr}/ws/ingest", max_size=1 << 20, compression=None) as ws:
+        await ws.send(json.dumps(HELLO | {"stream": f"bench-{i}"}))
+        ready = json.loads(await ws.recv())
+        if ready.get("type") != "ready":
+            run.refused += 1
+            return
+        drain = asyncio.create_task(_drain(ws))
+        period, start, k = 1.0 / run.rate, time.monotonic() + 0.001 * i, 0
+        try:
+            while not stop.is_set():
+                delay = start + k * period - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                j = k % REC.n_frames
+                frame = {"t": k * period, "R": R32[j].tobytes(), "root": None}
+                await ws.send(msgpack.packb(frame, use_bin_type=True))
+                run.sent += 1
+                k += 1
+        finally:
+            drain.cancel()
+
+
+async def _drain(ws: ClientConnection) -> None:
+    async for _ in ws:
+        pass
+
+
+async def view(addr: str, i: int, path: str, run: Run, stop: asyncio.Event) -> None:
+    """A viewer of stream ``i``: records (stream, seq) -> receive minus sent, in ms."""
+    got = run.received[path]
+    for _ in range(200):  # the stream may not be listed on B yet
+        try:
+            async with connect(f"ws://{addr}/ws/streams/bench-{i}", max_size=1 << 20, compression=None) as ws:
+                async for message in ws:
+                    now = time.time_ns() / 1e6
+                    if stop.is_set():
+                        return
+                    if isinstance(message, bytes) and run.window[0] <= now <= run.window[1]:
+                        doc = msgpack.unpackb(message, raw=False)
+                        got[(i, doc["seq"])] = now - doc["sent_ms"]
+                run.closed[path].append(ws.close_code)  # closed by the server (1013: too slow)
+            return
+        except Exception:  # refused before it was registered: try again shortly
+            await asyncio.sleep(0.1)
+
+
+async def load(addr_a: str, addr_b: str, streams: int, rate: float, warmup: float, seconds: float,
+               pids: dict[str, int]) -> dict[str, Any]:
+    run, stop = Run(rate=rate), asyncio.Event()
+    tasks = [asyncio.create_task(ingest(addr_a, i, run, stop)) for i in range(streams)]
+    await asyncio.sleep(1.0)
+    tasks += [asyncio.create_task(view(addr_a, i, "same", run, stop)) for i in range(streams)]
+    tasks += [asyncio.create_task(view(addr_b, i, "cross", run, stop)) for i in range(streams)]
+    await asyncio.sleep(warmup)
+    now = time.time_ns() / 1e6
+    run.window = (now, now + seconds * 1000)
+    cpu0 = {n: cpu_s(p) for n, p in pids.items()}
+    t0 = time.monotonic()
+    await asyncio.sleep(seconds)
+    cpu = {n: (cpu_s(p) - cpu0[n]) / (time.monotonic() - t0) for n, p in pids.items()}
+    stop.set()
+    await asyncio.sleep(0.5)
+    for task in tasks:
+        task.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    return summary(run, streams, seconds, cpu)
+
+
+def summary(run: Run, streams: int, seconds: float, cpu: dict[str, float]) -> dict[str, Any]:
+    same, cross = run.received["same"], run.received["cross"]
+    both = sorted(set(same) & set(cross))
+    added = np.array([cross[k] - same[k] for k in both]) if both else np.array([np.nan])
+
+    def pct(values: Any, q: float) -> float:
+        return float(np.percentile(np.asarray(list(values)), q)) if len(values) else float("nan")
+
+    expected = streams * run.rate * seconds
+    return {"streams": streams, "rate_hz": run.rate, "refused": run.refused,
+            "same_p50_ms": pct(same.values(), 50), "same_p99_ms": pct(same.values(), 99),
+            "cross_p50_ms": pct(cross.values(), 50), "cross_p99_ms": pct(cross.values(), 99),
+            "added_p50_ms": float(np.percentile(added, 50)), "added_p99_ms": float(np.percentile(added, 99)),
+            "p99_ratio": pct(cross.values(), 99) / pct(same.values(), 99),
+            "delivered_same": len(same) / expected, "delivered_cross": len(cross) / expected,
+            "viewers_closed": {k: v for k, v in run.closed.items() if v},
+            "cpu": {n: round(v, 3) for n, v in cpu.items()}, "loadavg": os.getloadavg()}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--streams", type=int, default=50)
+    p.add_argument("--rate", type=float, default=30.0)
+    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--warmup", type=float, default=5.0)
+    p.add_argument("--server-core", type=int, default=0)
+    p.add_argument("--client-core", type=int, default=1)
+    args = p.parse_args()
+    with servers(args.server_core, args.streams) as (addr_a, addr_b, pids):
+        os.sched_setaffinity(0, {args.client_core})
+        try:
+            import uvloop
+
+            runner: Any = uvloop.run
+        except ImportError:
+            runner = asyncio.run
+        result = runner(load(addr_a, addr_b, args.streams, args.rate, args.warmup, args.seconds, pids))
+    print(json.dumps(result, indent=1))
+    print(f"\n{result['streams']} streams x {result['rate_hz']:g} Hz: same replica p50/p99 "
+          f"{result['same_p50_ms']:.1f}/{result['same_p99_ms']:.1f} ms, across Redis "
+          f"{result['cross_p50_ms']:.1f}/{result['cross_p99_ms']:.1f} ms; added by the hop p50/p99 "
+          f"{result['added_p50_ms']:.1f}/{result['added_p99_ms']:.1f} ms; "
+          f"p99 ratio {result['p99_ratio']:.2f}; "
+          f"delivered {result['delivered_same']:.1%} / {result['delivered_cross']:.1%}")
+
+
+if __name__ == "__main__":
+    main()
