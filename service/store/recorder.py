@@ -13,9 +13,17 @@ commits what has accumulated as one batch every ``flush_every_s`` seconds (soone
 ``max_batch`` frames are waiting). Each commit is durable against the process being killed
 (see ``service.store.sqlite``), so a SIGKILL loses at most the frames of the last
 ``flush_every_s`` plus the commit in flight (measured in tests/service/test_recorder.py). A
-transient store error (database locked, I/O) keeps the frames and retries at the next tick;
-any other error, or more than ``max_pending`` frames waiting, fails the recorder: the next
-``append``/``close`` raises ``RecorderError``.
+transient store error (SQLite locked, disk I/O, PostgreSQL down or restarting:
+``StoreUnavailableError``) keeps the frames and retries at the next tick; any other error, or
+more than ``max_pending`` frames waiting, fails the recorder: the next ``append``/``close``
+raises ``RecorderError``.
+
+The wait is bounded: at most ``max_buffer_s`` seconds of capture time are held (default 60 s).
+When the store stays away longer, the oldest waiting frames are dropped (``dropped`` in the
+stats), so the recording goes on with a gap instead of failing; once the store is back, the
+gap is marked on the session as an audit entry ``recording_gap`` (actor ``recorder``, detail
+``from_t``/``to_t``: capture seconds of the first and last frame lost, ``frames``, ``cause``),
+and the stored frame times jump across it.
 
 States: RECORDING -> CLOSED (``close``) or RECORDING -> FAILED (a commit failed for good;
 ``close`` then marks the session INTERRUPTED and raises).
@@ -51,7 +59,8 @@ from service.store.base import (
 __all__ = ["RecorderError", "RecorderState", "RecorderStats", "SessionRecorder", "recover_interrupted"]
 
 F32 = NDArray[np.float32]
-_FINAL_TRIES = 50  # x 0.1 s
+_FINAL_WAIT_S = 5.0  # closing: how long the last commit may ride out an unavailable store
+GAP_ACTION, GAP_ACTOR = "recording_gap", "recorder"
 
 
 class RecorderError(StoreError):
@@ -77,6 +86,7 @@ class RecorderStats:
     last_appended_t: float | None
     last_committed_t: float | None
     last_error: str
+    dropped: int = 0  # frames dropped because the store stayed unavailable past max_buffer_s
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,14 +116,19 @@ class SessionRecorder:
         flush_every_s: the longest time a frame waits in memory before its batch is committed.
         max_batch: commit as soon as this many frames wait; also the largest batch.
         max_pending: fail rather than hold more frames than this while the store is unavailable.
+        max_buffer_s: hold at most this many seconds (capture time) of frames while the store is
+            unavailable; older ones are dropped and the gap is marked (module docstring).
         on_commit: called (on the recorder's thread) with the stats after each commit.
     """
 
     def __init__(self, store: Store, session_id: str, *, flush_every_s: float = 0.5, max_batch: int = 240,
                  max_pending: int = 60 * 60 * 10, on_commit: Callable[[RecorderStats], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, max_buffer_s: float = 60.0) -> None:
         if not (math.isfinite(flush_every_s) and 0 < flush_every_s <= 60):
             raise ValueError(f"flush_every_s: expected seconds in (0, 60], got {flush_every_s!r}")
+        if not (math.isfinite(max_buffer_s) and max_buffer_s >= flush_every_s):
+            raise ValueError(f"max_buffer_s: expected seconds >= flush_every_s ({flush_every_s}), got "
+                             f"{max_buffer_s!r}")
         if not 1 <= max_batch <= max_pending:
             raise ValueError(f"max_batch: expected 1 <= max_batch <= max_pending, got {max_batch}, "
                              f"{max_pending}")
@@ -125,6 +140,9 @@ class SessionRecorder:
         self._K, self._J = len(session.channels), len(session.stream.segments)
         self._P = len(session.stream.keypoint_names)
         self._flush_every, self._max_batch, self._max_pending = flush_every_s, max_batch, max_pending
+        self._max_buffer_s = float(max_buffer_s)
+        self._dropped = 0
+        self._gap: list[float] | None = None  # [first lost t, last lost t, frames]: not yet marked
         self._on_commit, self._clock = on_commit, clock
         self._lock = threading.Lock()  # guards the queue and the counters
         self._flush_lock = threading.Lock()
@@ -151,7 +169,7 @@ class SessionRecorder:
             return RecorderStats(self._state, self._appended, self._committed, self._batches,
                                  len(self._pending), self._retries,
                                  None if self._appended == 0 else self._last_t, self._last_committed_t,
-                                 "" if self._error is None else repr(self._error))
+                                 "" if self._error is None else repr(self._error), self._dropped)
 
     def append(self, t: float, *, valid: bool, reason: str | None, raw: ArrayLike, filtered: ArrayLike,
                R: ArrayLike, root: ArrayLike | None = None, keypoints: ArrayLike | None = None) -> None:
@@ -174,6 +192,8 @@ class SessionRecorder:
             self._pending.append(frame)
             self._appended += 1
             self._last_t = t
+            if t - self._pending[0].t > self._max_buffer_s:
+                self._drop_oldest(t - self._max_buffer_s)
             full = len(self._pending) >= self._max_batch
         if full:
             self._wake.set()
@@ -245,6 +265,39 @@ class SessionRecorder:
             raise RecorderError(f"session {self.session_id}: expected a recording recorder, got "
                                 f"{self._state.value}")
 
+    def _drop_oldest(self, keep_from: float) -> None:
+        """Drop waiting frames older than ``keep_from`` (capture s), extending the open gap
+        (caller holds the lock)."""
+        n = 0
+        while n < len(self._pending) - 1 and self._pending[n].t < keep_from:
+            n += 1
+        if n == 0:
+            return
+        first, last = self._pending[0].t, self._pending[n - 1].t
+        del self._pending[:n]
+        self._dropped += n
+        if self._gap is None:
+            self._gap = [first, last, float(n)]
+        else:
+            self._gap[1], self._gap[2] = last, self._gap[2] + n
+
+    def _mark_gap(self) -> None:
+        """After a commit: write the open gap's audit entry (kept for the next commit if the store
+        is away again)."""
+        with self._lock:
+            gap, cause = self._gap, "" if self._error is None else str(self._error)[:300]
+        if gap is None:
+            return
+        try:
+            self.store.audit(actor=GAP_ACTOR, action=GAP_ACTION, session_id=self.session_id,
+                             detail={"from_t": gap[0], "to_t": gap[1], "frames": int(gap[2]),
+                                     "cause": cause})
+        except StoreUnavailableError:
+            return
+        with self._lock:
+            if self._gap is gap:
+                self._gap = None
+
     def _fail(self, exc: BaseException) -> None:
         self._error = exc
         self._state = RecorderState.FAILED
@@ -256,13 +309,20 @@ class SessionRecorder:
             self._wake.clear()
             deadline = self._clock() + self._flush_every
             self._flush()
-        for _ in range(_FINAL_TRIES):  # closing: commit what is left, riding out brief locks
+        final = time.monotonic() + _FINAL_WAIT_S
+        while True:  # closing: commit what is left, riding out brief locks and outages
             if self._state is not RecorderState.RECORDING:
                 return
             self._flush()
             with self._lock:
-                if not self._pending:
-                    return
+                done = not self._pending
+            if done:
+                self._mark_gap()
+                with self._lock:
+                    if self._gap is None or time.monotonic() > final:
+                        return  # (a gap left unmarked: the store went away again meanwhile)
+            elif time.monotonic() > final:
+                break
             time.sleep(0.1)
         with self._lock:
             self._fail(RecorderError(f"session {self.session_id}: the store stayed unavailable; "
@@ -284,6 +344,8 @@ class SessionRecorder:
                     self._pending[:0] = chunk + frames
                     self._retries += 1
                     self._error = exc
+                    if self._last_t - self._pending[0].t > self._max_buffer_s:
+                        self._drop_oldest(self._last_t - self._max_buffer_s)
                 return
             except BaseException as exc:  # reported through append/close
                 with self._lock:
@@ -293,6 +355,7 @@ class SessionRecorder:
                 self._committed += len(chunk)
                 self._batches += 1
                 self._last_committed_t = chunk[-1].t
+            self._mark_gap()
             if self._on_commit is not None:
                 try:
                     self._on_commit(self.stats())

@@ -167,6 +167,54 @@ def test_transient_errors_are_retried_without_losing_frames(store: AnyStore) -> 
     assert store.read_series(sid).n == 20 and store.get_session(sid).state is SessionState.STOPPED
 
 
+class OutageStore:
+    """A test double around a real store: while ``down`` is set, appends raise the error an
+    unreachable database gives (``StoreUnavailableError``), as PostgreSQL being restarted would."""
+
+    def __init__(self, store: AnyStore) -> None:
+        self.store, self.down = store, True
+
+    def append_frames(self, session_id: str, batch: FrameSeries) -> int:
+        if self.down:
+            raise StoreUnavailableError("PostgreSQL db:5432/x is unavailable: connection refused")
+        return self.store.append_frames(session_id, batch)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.store, name)
+
+
+def test_a_long_outage_keeps_the_newest_frames_and_marks_the_gap(store: AnyStore) -> None:
+    """The wait is bounded by capture time: past ``max_buffer_s`` the oldest frames go, the
+    recording goes on, and the gap is written to the audit log once the store is back."""
+    sid = recording_session(store)
+    outage = OutageStore(store)
+    rec = SessionRecorder(outage, sid, flush_every_s=0.02, max_buffer_s=1.0)
+    rng = np.random.default_rng(8)
+    ts = append_n(rec, rng, 180)  # 3 s of capture time at 60 Hz, all while the store is away
+    tries = rec.stats().retries
+    wait_for(lambda: rec.stats().retries >= tries + 2, 5.0, "retries while the store is away")
+    stats = rec.stats()
+    assert stats.committed == 0 and stats.dropped >= 115 and stats.pending <= 61  # ~1 s kept, in memory
+    assert store.list_audit(action="recording_gap").total == 0  # not marked while the store is away
+    outage.down = False
+    ts += append_n(rec, rng, 30, t0=3.0)
+    rec.close()
+    stats = rec.stats()
+    assert stats.committed + stats.dropped == stats.appended == 210
+    series = store.read_series(sid)
+    assert series.n == stats.committed and store.get_session(sid).state is SessionState.STOPPED
+    kept = np.asarray(ts[stats.dropped:])
+    np.testing.assert_array_equal(series.t, kept)  # the newest frames, in order, nothing twice
+    assert series.t[0] - ts[0] >= 1.9 and series.t[-1] == ts[-1]
+    gap = store.list_audit(action="recording_gap", session_id=sid).items
+    assert len(gap) == 1 and gap[0].actor == "recorder", gap
+    assert gap[0].detail["frames"] == stats.dropped
+    assert gap[0].detail["from_t"] == ts[0] and gap[0].detail["to_t"] == ts[stats.dropped - 1]
+    assert "unavailable" in gap[0].detail["cause"]
+    with pytest.raises(ValueError, match="max_buffer_s: expected seconds >= flush_every_s"):
+        SessionRecorder(store, recording_session(store), flush_every_s=0.5, max_buffer_s=0.1)
+
+
 def test_a_failed_recorder_raises_and_marks_the_session_interrupted(store: AnyStore) -> None:
     sid = recording_session(store)
     rec = SessionRecorder(FlakyStore(store, 1, OSError("disk on fire")), sid,
