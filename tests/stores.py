@@ -14,6 +14,7 @@ Fixtures: ``backend`` ("sqlite", "postgres"; a test that takes it runs once per 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import secrets
 import sqlite3
@@ -29,8 +30,8 @@ import pytest
 from service.store import SqliteStore
 from service.store.postgres import PostgresStore
 
-__all__ = ["BACKENDS", "backend", "execute_raw", "make_store", "pg_run_database", "pg_url",
-           "postgres_or_skip", "raw_errors", "url_with_schema"]
+__all__ = ["BACKENDS", "backend", "database_down", "execute_raw", "make_store", "pg_run_database", "pg_url",
+           "postgres_or_skip", "raw_errors", "throwaway_database", "url_with_schema"]
 
 DEFAULT_TEST_DATABASE = "postgresql://127.0.0.1:5432/test"
 BACKENDS = ("sqlite", "postgres")
@@ -146,3 +147,32 @@ def execute_raw(store: Any, statement: str) -> list[tuple[Any, ...]]:
     with psycopg.connect(store.conninfo, autocommit=True) as pg:
         cur = pg.execute(statement)
         return [tuple(r) for r in cur.fetchall()] if cur.description else []
+
+
+@contextlib.contextmanager
+def throwaway_database(admin_url: str) -> Iterator[tuple[str, str]]:
+    """A database of its own on the server of ``admin_url`` (for a test that takes it away):
+    its name and URL; dropped afterwards."""
+    name = f"jt_down_{uuid.uuid4().hex[:8]}"
+    with psycopg.connect(admin_url, autocommit=True) as admin:
+        admin.execute(f'CREATE DATABASE "{name}"')
+    try:
+        yield name, url_with_schema(psycopg.conninfo.make_conninfo(admin_url, dbname=name), "public")
+    finally:
+        with psycopg.connect(admin_url, autocommit=True) as admin:
+            admin.execute(f'ALTER DATABASE "{name}" WITH ALLOW_CONNECTIONS true')
+            admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@contextlib.contextmanager
+def database_down(admin_url: str, name: str) -> Iterator[None]:
+    """The database refuses new connections and its sessions are cut, as in a restart of the
+    server, until the block ends."""
+    with psycopg.connect(admin_url, autocommit=True) as admin:
+        admin.execute(f'ALTER DATABASE "{name}" WITH ALLOW_CONNECTIONS false')
+        admin.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s", (name,))
+    try:
+        yield
+    finally:
+        with psycopg.connect(admin_url, autocommit=True) as admin:
+            admin.execute(f'ALTER DATABASE "{name}" WITH ALLOW_CONNECTIONS true')

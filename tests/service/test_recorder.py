@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 
@@ -367,3 +368,49 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(make_store: Any, tmp_
                            filter=FilterSpec(kind="none"))
     assert redone.valid.all()
     np.testing.assert_allclose(redone.angles, series.raw, atol=1e-3)
+
+
+# -- PostgreSQL going away under a running server ----------------------------------------------
+
+def test_with_postgresql_down_rest_answers_503_and_the_recording_rides_it_out(
+        pg_run_database: str, tmp_path: Path) -> None:
+    """A real uvicorn on a PostgreSQL store recording the squat replay; the database refuses
+    connections for ~2 s: REST answers 503 naming the database, the recorder keeps the frames
+    in memory, and once the database is back every frame is stored, with no gap marked."""
+    from service.capture.worker import WorkerConfig
+    from service.server.app import create_app
+    from service.server.settings import Settings
+    from service.store import Role
+    from tests.service.serving import CONSENT, bearer, instance, running, wait_ready
+    from tests.stores import database_down, throwaway_database
+
+    with throwaway_database(pg_run_database) as (name, url), \
+            PostgresStore(url, data_dir=tmp_path / "data", kdf=Kdf(n=2**10), timeout_s=1.0) as store:
+        _, key = store.create_api_key(name="dr", role=Role.CLINICIAN)
+        source = WorkerConfig(source=f"replay:{SQUAT}", table="soma_gemx", replay_speed=1.0, loop=True)
+        app = create_app(settings=Settings(instance=instance()), store=store, source=source)
+        with running(app) as addr, httpx.Client(base_url=f"http://{addr}", timeout=30,
+                                                headers=bearer(key)) as http:
+            wait_ready(http)
+            made = http.post("/api/sessions", json={"subject": "P-PG", "exercise": "squats",
+                                                    "consent": CONSENT})
+            assert made.status_code == 201, made.text
+            sid = made.json()["id"]
+            assert http.post(f"/api/sessions/{sid}/start").status_code == 200
+            wait_for(lambda: store.get_session(sid).n_frames > 0, 20, "the first committed batch")
+            with database_down(pg_run_database, name):
+                time.sleep(0.5)
+                down = http.get("/api/sessions")
+                assert down.status_code == 503, down.text
+                assert f"/{name} is unavailable" in down.json()["detail"], down.text
+                assert down.headers.get("retry-after") == "1"
+                time.sleep(1.5)
+            wait_for(lambda: http.get("/api/sessions").status_code == 200, 30, "REST after the outage")
+            time.sleep(1.0)
+            stopped = http.post(f"/api/sessions/{sid}/stop")
+            assert stopped.status_code == 200, stopped.text
+        series = store.read_series(sid)
+        gaps = np.diff(series.t)
+        assert series.n >= 60 and gaps.max() < 0.5, f"largest gap {gaps.max():.3f} s"  # none lost
+        assert store.list_audit(action="recording_gap").total == 0
+        assert store.get_session(sid).state is SessionState.STOPPED

@@ -13,7 +13,6 @@ import sqlite3
 import stat
 import threading
 import time
-import uuid
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -46,7 +45,8 @@ from service.store.migrate import Migration, load_migrations, migrate, split_sta
 from service.store.pg_migrate import load_pg_migrations
 from service.store.postgres import PostgresStore, describe_url
 from service.store.sqlite import DB_FILENAME
-from tests.stores import execute_raw, raw_errors, url_with_schema
+from tests.service.serving import wait_for
+from tests.stores import database_down, execute_raw, raw_errors, throwaway_database
 
 FAST_KDF = Kdf(n=2**10)  # the default (2**14) costs ~40 ms per hash; one test uses it
 INFO = StreamInfo(estimator="test", skeleton="SOMA", table="soma_gemx", segments=("a", "b", "c"),
@@ -689,37 +689,24 @@ def test_pg_a_database_going_away_is_unavailable_then_serves_again(pg_run_databa
                                                                    tmp_path: Path) -> None:
     """The database refuses connections and its sessions are cut (as in a restart): every call
     raises ``StoreUnavailableError`` (the app's 503) until it is back, then the pool reconnects."""
-    name = f"jt_down_{uuid.uuid4().hex[:8]}"
-    with psycopg.connect(pg_run_database, autocommit=True) as admin:
-        admin.execute(f'CREATE DATABASE "{name}"')
-    url = url_with_schema(psycopg.conninfo.make_conninfo(pg_run_database, dbname=name), "public")
-    try:
-        with PostgresStore(url, data_dir=tmp_path, kdf=FAST_KDF, timeout_s=1.0) as store:
-            sid = new_session(store).id
-            with psycopg.connect(pg_run_database, autocommit=True) as admin:
-                admin.execute(f'ALTER DATABASE "{name}" WITH ALLOW_CONNECTIONS false')
-                admin.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s",
-                              (name,))
+    with throwaway_database(pg_run_database) as (name, url), \
+            PostgresStore(url, data_dir=tmp_path, kdf=FAST_KDF, timeout_s=1.0) as store:
+        sid = new_session(store).id
+        with database_down(pg_run_database, name):
             for call in (lambda: store.get_session(sid), lambda: store.list_sessions(),
                          lambda: store.create_session(subject="P2", consent={}, provenance={})):
                 with pytest.raises(StoreUnavailableError, match=f"PostgreSQL .*/{name} is unavailable"):
                     call()
-            with psycopg.connect(pg_run_database, autocommit=True) as admin:
-                admin.execute(f'ALTER DATABASE "{name}" WITH ALLOW_CONNECTIONS true')
-            deadline = time.monotonic() + 30
-            while True:
-                try:
-                    assert store.get_session(sid).subject == "P001"
-                    break
-                except StoreUnavailableError:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(0.2)
-            assert store.list_sessions().total == 1
-    finally:
-        with psycopg.connect(pg_run_database, autocommit=True) as admin:
-            admin.execute(f'ALTER DATABASE "{name}" WITH ALLOW_CONNECTIONS true')
-            admin.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+        wait_for(lambda: _answers(store), 30, "the store after the database came back")
+        assert store.get_session(sid).subject == "P001" and store.list_sessions().total == 1
+
+
+def _answers(store: AnyStore) -> bool:
+    try:
+        store.list_sessions()
+    except StoreUnavailableError:
+        return False
+    return True
 
 
 def test_threads_share_the_store(store: AnyStore) -> None:
