@@ -323,7 +323,8 @@ def test_a_walk_shows_gait_and_a_recording_says_so_until_refreshed(serve: Any, b
             # both sides adequate: compared, and the cadence from both (no note)
             expect(page.get_by_test_id("gait-symmetry")).to_contain_text("Left/right compared")
             expect(page.get_by_test_id("gait-cadence-note")).to_be_hidden()
-            expect(page.get_by_test_id("gait-knee-si")).to_have_text(re.compile(r"^\d+\.\d % \(0 = symmetric\)$"))
+            expect(page.get_by_test_id("gait-knee-si")).to_have_text(
+                re.compile(r"^\d+\.\d % \(0 = symmetric\)$"))
             for joint in ("knee_angle", "hip_flexion"):
                 figure = page.get_by_test_id(f"waveform-{joint}")
                 expect(figure.locator("canvas")).to_have_count(1)
@@ -374,6 +375,12 @@ _WIDTHS = """() => {
       if (r.width < Math.min(150, 0.4 * w) || (lines > 1 && text.length / lines < 10))
         out.narrow.push(`${dl.id}: "${text.slice(0, 30)}" ${Math.round(r.width)} px, ${lines} lines`);
     }
+  }
+  for (const cell of document.querySelectorAll('#main table.stackable tbody :is(th, td)')) {
+    if (!cell.offsetParent) continue;
+    const r = cell.getBoundingClientRect(), row = cell.parentElement.getBoundingClientRect();
+    if (cell.scrollWidth > cell.clientWidth + 1 || r.right > row.right + 1)
+      out.tables.push(`${cell.closest('table').id} cell "${cell.textContent.slice(0, 30)}" overflows`);
   }
   for (const t of document.querySelectorAll('#main table')) {
     if (!t.offsetParent) continue;
