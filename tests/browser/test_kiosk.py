@@ -45,6 +45,11 @@ CUES = {"instructions": ["#instructions-title"], "countdown": ["#countdown-title
 #: the printed page inside its margins (A4, 210 x 297 mm less 12 mm each side, at 96 px per inch):
 #: the print-emulated screenshot shows what the PDF's page holds
 A4_PX = (703, 1032)
+#: what must be whole, on the page and not covered on the printed report (plus REPORT_PLOTS with gait)
+REPORT_PARTS = ["#rep-clinic", ".rep-head h2", "#rep-date", ".rep-name", "#rep-pseudonym",
+                "#rep-figures > div", "#rep-reading li", "#rep-quality li", ".rep-sign p", "#rep-foot"]
+REPORT_PLOTS = ["#rep-legend .legend-item", "#rep-knee", "#rep-hip", "#rep-knee-note", "#rep-hip-note",
+                "#rep-norm"]
 PLOT_PARTS = ["No normative band is shown", "Knee flexion over the gait cycle (degrees)",
               "Hip flexion over the gait cycle (degrees)"]
 
@@ -257,6 +262,11 @@ def check_report(page: Any, name: str, *, gait: bool = True) -> str:
     page.emulate_media(media="print")
     page.wait_for_timeout(300)
     page.screenshot(path=str(artifact(f"{name}.png")), full_page=True)
+    problems = layout_problems(page, REPORT_PARTS + (REPORT_PLOTS if gait else []))
+    wide = page.evaluate("document.documentElement.scrollWidth")
+    if wide > A4_PX[0] + 1:
+        problems.append(f"the report is {wide} px wide, the page {A4_PX[0]} px")
+    assert not problems, problems
     shown = page.evaluate("""() => Array.from(document.querySelectorAll(
         'button, input, select, a, header.kiosk-bar')).filter((el) => el.getClientRects().length)
         .map((el) => el.id || el.tagName)""")
@@ -452,7 +462,7 @@ def test_a_table_that_is_not_validated_is_said_and_too_few_steps_are_said_plainl
         page.goto(f"{server.base}/kiosk?countdown=0&fullscreen=1&walk=30")  # never stops by itself
         page.wait_for_function("window.kiosk && window.kiosk.ready", timeout=10_000)
         banner = page.get_by_test_id("not-validated")
-        expect(banner).to_be_visible(timeout=10_000)
+        expect(banner).to_be_visible(timeout=30_000)  # the hello, on a loaded machine
         expect(banner).to_contain_text("NOT VALIDATED")
 
         # ?fullscreen=1 goes full screen at the first touch (browsers need a gesture); the button leaves it

@@ -18,7 +18,7 @@ import {
 const $ = (id) => document.getElementById(id);
 
 /** The plots' size on paper, in CSS pixels (96 per inch): two side by side across 186 mm. */
-export const PRINT_PLOT = { width: 336, height: 330, font: 13 };
+export const PRINT_PLOT = { width: 336, height: 300, font: 13 };
 
 export const NO_NORM_BAND = "No normative band is shown: no normative gait data whose licence allows " +
   "it to be shipped with this software is bundled. Compare with published references with care: " +
@@ -58,7 +58,7 @@ export function renderReport({ uPlot, summary, session, subject, info, when, war
     legendWords($("rep-legend"), "print");
     const band = document.createElement("span");
     band.className = "legend-item";
-    band.textContent = "Shaded band: ± 1 SD of the person's own cycles";
+    band.textContent = "Shaded band: ± 1 SD";
     $("rep-legend").append(band);
     for (const [joint, key] of [["knee_angle", "knee"], ["hip_flexion", "hip"]]) {
       $(`rep-${key}-note`).textContent = plotNote(g, joint);
