@@ -406,6 +406,7 @@ def test_a_device_key_is_asked_once_and_the_flow_works_with_it(browser: Any, ser
         page.keyboard.press("Enter")
         assert state(page) == "countdown"
         expect(page.get_by_test_id("countdown")).to_have_text("2")
+        check_cues(page, "countdown")
         page.screenshot(path=str(artifact("kiosk-countdown.png")))
         page.keyboard.press("Escape")
         assert state(page) == "instructions"

@@ -66,7 +66,8 @@ export function renderReport({ uPlot, summary, session, subject, info, when, war
     }
   }
   const reading = $("rep-reading");
-  for (const [text, testid, strong] of readings(summary, g, warning)) item(reading, text, testid, strong);
+  const table = session && session.provenance ? session.provenance.table : null;
+  for (const [text, testid, strong] of readings(summary, g, warning, table)) item(reading, text, testid, strong);
   quality(summary, g, durationS);
   footer(session, info, when);
 }
@@ -78,7 +79,7 @@ function figures(g) {
     ["Cadence", g ? `${fixed(g.cadence_steps_per_min, 0)} steps/min` : "—"],
     ["Steps", g ? String(g.steps) : "—"],
     ["Stride time", g ? `${fixed(g.stride_time_s, 2)} s` : "—"],
-    ["Walking speed", speed === null ? "not measured" : `${speed.toFixed(2)} m/s`],
+    ["Walking speed", !g ? "—" : speed === null ? "not measured" : `${speed.toFixed(2)} m/s`],
   ];
   for (const [label, value] of rows) {
     const box = document.createElement("div");
@@ -91,10 +92,15 @@ function figures(g) {
   }
 }
 
-/** [text, testid, strong] of the plain-language reading, most important first. */
-export function readings(summary, g, warning) {
+/** [text, testid, strong] of the plain-language reading, most important first. `warning`: the
+ *  NOT VALIDATED words ("" for a validated table); `table`: the session's provenance table. */
+export function readings(summary, g, warning, table = null) {
   const out = [];
-  if (warning) out.push([`${warning}. These numbers are not for diagnosis or treatment decisions.`, "rep-not-validated", true]);
+  if (warning) {
+    const why = table ? `the calibration table ${table.id} is "${table.status}"` : warning.replace(/^NOT VALIDATED:\s*/, "");
+    out.push([`NOT VALIDATED: ${why}. These angles are not for clinical use: base no diagnosis or treatment on them.`,
+              "rep-not-validated", true]);
+  }
   if (!g) {
     out.push([summary ? "Not enough steps were seen to describe the walk: no gait figures are given."
       : "No frames were recorded: no gait figures are given.", "rep-no-gait", true]);
