@@ -24,7 +24,8 @@ def health(rt: RuntimeDep) -> dict[str, Any]:
     source = None if report is None or report.source is None else report.source
     api_only = sup is None and NO_SOURCE in (rt.source.source, rt.settings.source)  # no worker to ask
     ok = api_only or (h is not None and h.state.value in ("running", "ended"))
-    return {
+    shared = {"bus": rt.bus.health()} if rt.bus.shared else {}  # --redis: is it answering (no secrets)
+    return shared | {
         "status": "ok" if ok else "degraded",
         "worker": None if h is None else {"state": h.state.value, "restarts": h.restarts,
                                           "last_error": redact_text(h.last_error), "pid": h.pid},

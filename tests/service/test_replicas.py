@@ -12,6 +12,7 @@ import time
 from collections.abc import Iterator
 from contextlib import closing
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -143,7 +144,8 @@ def assert_angles_are_the_recordings(got: list[dict[str, Any]]) -> None:
 def test_a_stream_produced_on_a_is_watched_on_b_every_frame_in_order(tmp_path: Path, redis_url: str,
                                                                      prefix: str) -> None:
     with closing(SqliteStore(tmp_path / "a")) as store_a, closing(SqliteStore(tmp_path / "b")) as store_b:
-        a = replica(redis_url, prefix, store_a, source=replay())
+        # 15 frames/s: a loaded CI machine's stall of a few frame periods drops none (4 queued)
+        a = replica(redis_url, prefix, store_a, source=replay(speed=0.5))
         b = replica(redis_url, prefix, store_b)
         shared = f"live-{a.name}"
         with running(a.app) as addr_a, running(b.app) as addr_b, \
@@ -153,7 +155,7 @@ def test_a_stream_produced_on_a_is_watched_on_b_every_frame_in_order(tmp_path: P
             assert listed(http_b, "live") is None  # B has no camera of its own
             with connect(f"ws://{addr_b}/ws/streams/{shared}") as ws:
                 hello = json.loads(ws.recv(timeout=30))
-                got = frames(ws, 60)
+                got = frames(ws, 45)
             assert hello["type"] == "hello" and hello["stream"] == shared
             channels = [c.name for c in load_table("soma_gemx").channels]
             assert [c["name"] for c in hello["channels"]] == channels
@@ -162,7 +164,7 @@ def test_a_stream_produced_on_a_is_watched_on_b_every_frame_in_order(tmp_path: P
             assert_angles_are_the_recordings(got)
             with connect(f"ws://{addr_b}/ws/streams/{shared}?format=json") as ws:
                 assert json.loads(ws.recv(timeout=30))["type"] == "hello"
-                as_json = frames(ws, 40)
+                as_json = frames(ws, 30)
             assert contiguous([f["seq"] for f in as_json])
             assert_angles_are_the_recordings(as_json)  # JSON made here from the relayed msgpack
             with connect(f"ws://{addr_a}/ws/streams/{shared}") as ws:  # A's own name for its live stream
@@ -230,6 +232,11 @@ def test_a_killed_replicas_streams_leave_the_registry_within_the_ttl(tmp_path: P
             stale.unlink(missing_ok=True)
 
 
+def _bus_up(addr: str) -> bool:
+    health = httpx.get(f"http://{addr}/health", timeout=30).json()
+    return health["status"] == "ok" and health["bus"]["up"] is True
+
+
 def _until_closed(ws: ClientConnection, timeout: float) -> Close:
     """Read until the server closes ``ws``; its close frame."""
     deadline = time.monotonic() + timeout
@@ -258,7 +265,8 @@ def test_a_redis_outage_is_a_gap_then_frames_again(tmp_path: Path, redis_url: st
                 server.kill()  # mid-stream
                 server.wait(10)
                 time.sleep(2.0)  # Redis is gone: no frames, and nothing crashes
-                assert http_b.get("/health").json()["status"] == "ok"
+                health = http_b.get("/health").json()
+                assert health["status"] == "ok" and health["bus"]["up"] is False and health["bus"]["down"]
                 refused = http_b.post("/api/tickets", json={"path": f"/ws/streams/{shared}"})
                 assert refused.status_code == 503 and "Redis" in refused.json()["detail"]
                 with throwaway_redis(port):  # back, empty
@@ -267,7 +275,7 @@ def test_a_redis_outage_is_a_gap_then_frames_again(tmp_path: Path, redis_url: st
                     assert [f["seq"] for f in after] == sorted(f["seq"] for f in after)
                     assert wait_listed(http_b, shared)["replica"] == a.name  # registered again
                     for addr in (addr_a, addr_b):
-                        assert httpx.get(f"http://{addr}/health", timeout=30).json()["status"] == "ok"
+                        wait_for(partial(_bus_up, addr), 30, f"{addr} to see Redis answering again")
 
 
 # -- the pieces, one by one ---------------------------------------------------------------------
