@@ -139,6 +139,7 @@ class PostgresStore:
         self.data_dir = Path(data_dir)
         self._clock, self._kdf, self._timeout = clock, kdf, float(timeout_s)
         self._closed = threading.Event()
+        self.shared = True  # replicas share it: start-up recovery goes by the recordings' leases
         self.applied: list[int] = []  # migrations applied by this open
         self.schema_version = 0
         if subject_key is None:

@@ -378,20 +378,30 @@ def _series(frames: list[_Frame], n_keypoints: int) -> FrameSeries:
         root=optional("root", (3,)), keypoints=optional("keypoints", (n_keypoints, 3)))
 
 
-def recover_interrupted(store: Store, *, reason: str = "the server stopped while recording") -> list[str]:
-    """Mark every session still RECORDING as INTERRUPTED, keeping its frames; returns their ids.
+def recover_interrupted(store: Store, *, reason: str = "the server stopped while recording",
+                        shared: bool | None = None, now: float | None = None) -> list[str]:
+    """Mark sessions still RECORDING whose recorder is gone as INTERRUPTED, keeping their frames;
+    returns their ids. Run once at start-up, before any recorder starts.
 
-    Run once at start-up, before any recorder starts: with one server per data directory, a
-    session left RECORDING belongs to a process that died (SIGKILL, crash, power loss). WAITING
-    sessions are left alone: their invite may still resume them until ``resume_until`` (see
-    ``SessionState``; the server stops those whose deadline passes).
+    ``shared`` False (one server per data directory, SQLite): every RECORDING session belongs to
+    a process that died (SIGKILL, crash, power loss). ``shared`` True (replicas on one
+    database, PostgreSQL): only those whose ``lease_until`` has passed at ``now`` (Unix s,
+    default the clock), since another replica renews the lease of its live recordings with each
+    batch. Default: the store's own ``shared`` attribute (False when it has none). WAITING
+    sessions are left alone: their invite may still resume them until ``resume_until``.
     """
+    shared = bool(getattr(store, "shared", False)) if shared is None else shared
+    when = time.time() if now is None else now
     ids: list[str] = []
+    offset = 0
     while True:
-        page = store.list_sessions(state=SessionState.RECORDING, limit=MAX_PAGE)
+        page = store.list_sessions(state=SessionState.RECORDING, limit=MAX_PAGE, offset=offset)
         if not page.items:
             return ids
         for session in page.items:
+            if shared and session.lease_until is not None and session.lease_until > when:
+                offset += 1  # a live recording of another replica: it stays in the listing
+                continue
             try:
                 store.mark_interrupted(session.id, reason=reason)
             except SessionStateError:

@@ -134,6 +134,7 @@ class SqliteStore:
         self._conns: list[tuple[threading.Thread, sqlite3.Connection]] = []
         self._lock = threading.Lock()
         self._state = StoreState.OPEN
+        self.shared = False  # one server per data directory (recover_interrupted)
         self.applied: list[int] = []  # migrations applied by this open
         self.schema_version = 0
         self.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)

@@ -247,12 +247,32 @@ def test_recover_interrupted_marks_only_recording_sessions(store: AnyStore) -> N
     created = store.create_session(subject="P2", consent={}, provenance={}).id
     stopped = recording_session(store)
     store.stop_session(stopped)
-    assert sorted(recover_interrupted(store)) == sorted(running)
-    assert recover_interrupted(store) == []
+    assert sorted(recover_interrupted(store, shared=False)) == sorted(running)  # one server's view
+    assert recover_interrupted(store, shared=False) == []
     assert {store.get_session(s).state for s in running} == {SessionState.INTERRUPTED}
     assert store.get_session(running[0]).end_reason == "the server stopped while recording"
     assert store.get_session(created).state is SessionState.CREATED
     assert store.get_session(stopped).state is SessionState.STOPPED
+
+
+def test_recovery_on_a_shared_database_spares_the_recordings_whose_lease_runs(make_store: Any) -> None:
+    """Replicas on one database: a replica starting up marks only the recordings whose lease
+    (renewed with each batch) has run out; SQLite's single server marks them all."""
+    now = [1_700_000_000.0]
+    store = make_store(kdf=Kdf(n=2**10), clock=lambda: now[0])
+    rng = np.random.default_rng(11)
+    live, dead = recording_session(store), recording_session(store)
+    now[0] += 20  # the live one's recorder commits a batch 20 s later, renewing its lease
+    store.append_frames(live, FrameSeries(t=[0.0], valid=[True], reasons=[""],
+                                          raw=rng.standard_normal((1, 3)),
+                                          filtered=rng.standard_normal((1, 3)),
+                                          R=rng.standard_normal((1, 2, 3, 3))))
+    lease, stale = store.get_session(live).lease_until, store.get_session(dead).lease_until
+    assert lease is not None and stale is not None and lease == stale + 20
+    assert recover_interrupted(store, shared=True, now=stale + 1) == [dead]  # the live one stays
+    assert store.get_session(live).state is SessionState.RECORDING
+    assert recover_interrupted(store, shared=True, now=lease + 1) == [live]
+    assert store.shared is isinstance(store, PostgresStore)  # what recover_interrupted defaults to
 
 
 def _squat_session(store: AnyStore, table: Table) -> tuple[str, StreamInfo]:
@@ -351,7 +371,13 @@ def test_sigkill_mid_session_loses_at_most_the_last_second(make_store: Any, tmp_
 
     with make_store() as store:  # the restarted server
         assert store.get_session(sid).state is SessionState.RECORDING
-        assert recover_interrupted(store) == [sid]
+        if store.shared:  # replicas: the dead one's lease must run out before another marks it
+            assert recover_interrupted(store) == []
+            lease = store.get_session(sid).lease_until
+            assert lease is not None
+            assert recover_interrupted(store, now=lease + 0.001) == [sid]
+        else:
+            assert recover_interrupted(store) == [sid]
         session = store.get_session(sid)
         series = store.read_series(sid)
         rec = series_as_recording(store, sid)
