@@ -16,11 +16,15 @@ from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 import httpx
+import numpy as np
 from playwright.sync_api import expect
 
+from core import synthetic
 from core.filters import FilterSpec
 from core.tables import load_table
-from service.store import Role, provenance_for
+from service.frames import StreamInfo
+from service.server.sessions.recording import summarise_session
+from service.store import FrameSeries, Role, provenance_for
 from tests.browser.conftest import ROOT, Server, artifact, guarded_page, replay
 from tests.browser.layout import layout_problems
 from tests.browser.test_kiosk_report import poor_left_walk
@@ -462,3 +466,56 @@ def test_the_session_page_fits_a_laptop_and_a_phone_in_one_visual_language(serve
                           ["[data-testid='session-row']", "[data-testid='apply-filters']",
                            "[data-testid='filter-subject']"])
                 assert not [c for c in guard.console if c.startswith("pageerror")], guard.console
+
+
+def unvalidated_walk(server: Server) -> str:
+    """A stopped, summarised walking session on MediaPipe's geometric table (not validated): the
+    synthetic walk's angles at 30 Hz on a stream clock that starts at 100 s, other channels
+    undefined. Stored through the store, as a recorder would."""
+    table = load_table("mediapipe_landmarks")
+    names = [c.name for c in table.channels]
+    store = server.store
+    made = store.create_session(
+        subject="P-jo", exercise="walking", consent={"given": True, "by": "physio D"},
+        provenance=provenance_for(table, estimator="mediapipe", model_version=None,
+                                  filter=FilterSpec(), source="camera 0"))
+    store.start_session(made.id, channels=names,
+                        stream=StreamInfo(estimator="mediapipe", skeleton="MediaPipeRig", table=table.id,
+                                          segments=("pelvis",)))
+    t = 100.0 + np.arange(0.0, 12.0, 1.0 / 30.0)
+    walk = synthetic.walking_angles(t - 100.0, cadence=110.0)
+    raw = np.full((len(t), len(names)), np.nan, dtype=np.float32)
+    for i, name in enumerate(names):
+        if name in walk:
+            raw[:, i] = walk[name]
+    store.append_frames(made.id, FrameSeries(t, np.ones(len(t), dtype=bool), [""] * len(t), raw, raw,
+                                             np.full((len(t), 1, 3, 3), np.nan, dtype=np.float32)))
+    store.stop_session(made.id)
+    summarise_session(store, made.id)
+    return made.id
+
+
+def test_not_validated_is_said_once_per_screen(serve: Any, browser: Any) -> None:
+    """A session on a table that is not validated: one NOT VALIDATED (the banner), not one per
+    channel row or in the provenance again, at 1280x720 and 390x844; its times from 0."""
+    with serve(replay(SQUAT, speed=1.0), no_auth=False) as server:
+        key = clinician(server)
+        sid = unvalidated_walk(server)
+        for width, height in ((1280, 720), (390, 844)):
+            with guarded_page(browser, f"sessions-unvalidated-{width}x{height}",
+                              viewport=(width, height)) as (page, _):
+                page.goto(f"{server.base}/sessions?id={sid}")
+                sign_in(page, key)
+                wait_ready(page, "detail")
+                expect(page.get_by_test_id("not-validated")).to_contain_text("NOT VALIDATED")
+                expect(page.get_by_test_id("gait")).to_be_visible()
+                rows = page.locator("tr[data-testid='channel-row'][data-trust='unvalidated']")
+                assert rows.count() >= 4
+                expect(rows.first).to_contain_text("primary (see the warning)")
+                text = page.locator("body").inner_text()
+                assert text.count("NOT VALIDATED") == 1, text.count("NOT VALIDATED")
+                assert "not validated" not in text.replace("NOT VALIDATED", "").lower()
+                assert page.evaluate("window.sessionsPage.angles.t[0]") == 0.0
+                expect(page.get_by_test_id("gait-cadence")).to_have_text(re.compile(r"^1[01]\d steps/min$"))
+                page.screenshot(path=str(artifact(f"sessions-unvalidated-{width}x{height}.png")),
+                                full_page=True)

@@ -902,6 +902,9 @@ function renderWaveforms(g) {
       bands.push({ series: [base + 1, base + 2], fill: `rgba(${rgb},0.16)` });
       words.push(`${Side}: ${sideLook(side)}, mean of ${w.cycles} cycle${w.cycles === 1 ? "" : "s"}, shaded band ±1 SD.`);
     }
+    for (const side of ["right", "left"]) {
+      if (!sides.some((x) => x.side === side)) words.push(`${side === "right" ? "Right" : "Left"}: not drawn, no usable cycle.`);
+    }
     const fig = el("figure", { class: "waveform", "data-testid": `waveform-${joint}` },
       el("figcaption", { text: `${title} over the gait cycle (degrees)` }));
     const plotNode = el("div", { class: "plot" });
@@ -1040,7 +1043,7 @@ function drawAngles() {
     node.append(el("figure", { class: "angle-joint", "data-testid": "angle-joint", "data-joint": joint },
       el("figcaption", { text: `${title} (degrees)` }), plotNode));
     const data = [a.t, ...names.map((n) => a.columns[a.names.indexOf(n)])];
-    makePlot(`angles_${joint}`, plotNode, { series, data, height, xLabel: TIME_LABEL, xName: "Time", yLabel: `${title} (°)`,
+    makePlot(`angles_${joint}`, plotNode, { series, data, height, xLabel: TIME_LABEL, xName: "Time", yLabel: "Degrees", // the caption names the joint in full
       xValue: (u, v) => (v === null || v === undefined ? "—" : `${v.toFixed(2)} s`), sync,
       describe: `${title} over time from the session's start: ${series.map((x) => x.label).join("; ")}` });
   }
