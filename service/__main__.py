@@ -57,6 +57,8 @@ def parser() -> argparse.ArgumentParser:
     keys.add_argument("--data-dir", type=Path, help="default: JOINTANGLES_DATA_DIR or ./data")
     keys.add_argument("--database", help="the server's --database (postgresql://...); default: "
                                          "JOINTANGLES_DATABASE, else SQLite in the data directory")
+    keys.add_argument("--subject-key-file", type=Path,
+                      help="the server's --subject-key-file; default: JOINTANGLES_SUBJECT_KEY_FILE")
     run = sub.add_parser("run", help="live: worker process -> ring -> angles on the console")
     run.add_argument("--source", default="demo", type=_console_source,
                      help="'demo' (bundled clip), a camera index or /dev/video*, a file, an rtsp/http "
@@ -163,7 +165,8 @@ def _serve(args: argparse.Namespace) -> None:
     print(redact_text(started), flush=True)  # a source URL's password never reaches the console
     if settings.preview:
         print("preview on: clinician/admin pages may watch the camera (GET /api/preview.mjpg)", flush=True)
-    store = open_store(data_dir=settings.data_dir, database=settings.database)
+    store = open_store(data_dir=settings.data_dir, database=settings.database,
+                       subject_key_file=settings.subject_key_file)
     try:
         _first_key(store, settings)
         app = create_app(settings=settings, store=store, source=config)
@@ -234,6 +237,8 @@ def keys_command(settings: Settings, *, role: str = "clinician") -> str:
     database = getattr(settings, "database", None)
     if database:
         words += ["--database", str(database)]
+    if settings.subject_key_file is not None:
+        words += ["--subject-key-file", str(Path(settings.subject_key_file).resolve())]
     return redact_text(shlex.join(words))
 
 
@@ -260,7 +265,8 @@ def _keys(args: argparse.Namespace) -> None:
     # without a public URL, say) are the server's business, not the key command's
     data_dir = args.data_dir or Path(os.environ.get(f"{ENV_PREFIX}DATA_DIR", str(Settings().data_dir)))
     database = args.database or os.environ.get(f"{ENV_PREFIX}DATABASE", "").strip() or None
-    store = open_store(data_dir=data_dir, database=database)
+    key_file = args.subject_key_file or os.environ.get(f"{ENV_PREFIX}SUBJECT_KEY_FILE", "").strip() or None
+    store = open_store(data_dir=data_dir, database=database, subject_key_file=key_file)
     try:
         if args.action == "create":
             record, key = store.create_api_key(name=args.name, role=Role(args.role))

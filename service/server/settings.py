@@ -50,6 +50,7 @@ class Settings:
     preview: bool = False  # the server camera's image and 2D keypoints to the pages (opt-in)
     log_level: str = "info"
     database: str | None = None  # postgresql://...: the session store on PostgreSQL (default: SQLite)
+    subject_key_file: Path | None = None  # the audit log's subject key (default: in data_dir)
     redis: str | None = None  # redis://host:port/db: share streams and tickets with other replicas
     redis_prefix: str = "jointangles:"  # every Redis key and channel of this deployment starts so
     clinic_name: str | None = None  # printed at the top of the kiosk's report
@@ -196,7 +197,7 @@ _FIELDS: dict[str, type] = {
     "host": str, "port": int, "source": str, "estimator": str, "table": str, "filter": str,
     "cutoff_hz": float, "data_dir": Path, "no_auth": bool, "allowed_origins": tuple, "public_url": str,
     "max_camera_streams": int, "max_camera_pixels": int, "instance": str, "log_level": str, "preview": bool,
-    "database": str,
+    "database": str, "subject_key_file": Path,
     "redis": str, "redis_prefix": str,
     "clinic_name": str,
 }
@@ -226,6 +227,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-level", help="uvicorn log level (default info)")
     p.add_argument("--database", help="postgresql://USER@HOST:5432/DB: the session store on PostgreSQL, "
                                       "shared by API replicas (default: SQLite in the data directory)")
+    p.add_argument("--subject-key-file", type=Path,
+                   help="the audit log's subject key (64 hex digits; default: DATA_DIR/audit-subject.key, "
+                        "made at first start); every replica of one --database needs the same one")
     p.add_argument("--redis", help="redis://HOST:6379/0: share live streams and tickets with the other API "
                                    "replicas through this Redis (default: none, all in process)")
     p.add_argument("--redis-prefix", help="prefix of this deployment's Redis keys (default jointangles:)")

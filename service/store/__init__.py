@@ -2,12 +2,15 @@
 summaries, API keys, invites and the audit log.
 
 ``Store`` (``base``) is the interface the web app uses; ``SqliteStore`` (``sqlite``) the
-embedded implementation (one WAL-mode SQLite file in a data directory, numbered migrations);
+embedded implementation (one WAL-mode SQLite file in a data directory, numbered migrations, the
+default), ``PostgresStore`` (``postgres``) the same on a PostgreSQL server shared by API
+replicas, and ``open_store`` (``backends``) picks one from ``--data-dir`` / ``--database``;
 ``SessionRecorder`` (``recorder``) writes a live session in batches, ``recover_interrupted``
 marks sessions whose process died; ``provenance_for`` and ``series_as_recording`` record how
 angles were made and let a session be extracted again.
 """
 
+from service.store.backends import open_store
 from service.store.base import (
     ApiKey,
     AuditEntry,
@@ -28,6 +31,7 @@ from service.store.base import (
     StoreUnavailableError,
     Summary,
 )
+from service.store.postgres import PostgresStore
 from service.store.provenance import provenance_for
 from service.store.recorder import (
     RecorderError,
@@ -48,6 +52,7 @@ __all__ = [
     "InviteScope",
     "NotFoundError",
     "Page",
+    "PostgresStore",
     "RecorderError",
     "RecorderState",
     "RecorderStats",
@@ -63,6 +68,7 @@ __all__ = [
     "StoreError",
     "StoreUnavailableError",
     "Summary",
+    "open_store",
     "provenance_for",
     "recover_interrupted",
     "series_as_recording",

@@ -1,6 +1,7 @@
 """The storage interface the web app uses: sessions, their frame series, summaries, API keys,
 invites, the audit log and a subject's erasure. ``SqliteStore`` (``service.store.sqlite``) is
-the embedded implementation; a server database can implement the same ``Store`` protocol.
+the embedded implementation (the default) and ``PostgresStore`` (``service.store.postgres``)
+the same protocol on a PostgreSQL server that API replicas share (docs/store.md).
 
 Session states, with the only transitions allowed (anything else raises ``SessionStateError``
 naming the session, its state and what was expected)::

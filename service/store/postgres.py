@@ -142,8 +142,8 @@ class PostgresStore:
         self.shared = True  # replicas share it: start-up recovery goes by the recordings' leases
         self.applied: list[int] = []  # migrations applied by this open
         self.schema_version = 0
+        self.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)  # the first-start key file too
         if subject_key is None:
-            self.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
             subject_key = load_or_create_key(self.data_dir)
         self._subject_key = subject_key
         self._pool: ConnectionPool[psycopg.Connection[DictRow]] = ConnectionPool(

@@ -16,7 +16,7 @@ import os
 import secrets
 from pathlib import Path
 
-__all__ = ["KEY_FILENAME", "REF_HEX_DIGITS", "load_or_create_key", "subject_ref"]
+__all__ = ["KEY_FILENAME", "REF_HEX_DIGITS", "load_or_create_key", "read_key_file", "subject_ref"]
 
 KEY_FILENAME = "audit-subject.key"
 REF_HEX_DIGITS = 32  # 128 bits of the HMAC: no collision among any clinic's pseudonyms
@@ -43,6 +43,16 @@ def load_or_create_key(data_dir: Path) -> bytes:
                 os.link(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
+    return read_key_file(path)
+
+
+def read_key_file(path: Path) -> bytes:
+    """The key in an existing file of 64 hex digits (``--subject-key-file``: replicas of one
+    database share it); ``ValueError`` for a missing file or another content. Never creates one:
+    a mistyped path must not start a second key."""
+    if not path.is_file():
+        raise ValueError(f"{path}: expected the audit log's subject key file (64 hex digits), found "
+                         f"no file; copy audit-subject.key from the first server's data directory")
     text = path.read_text(encoding="ascii").strip()
     try:
         key = bytes.fromhex(text)

@@ -805,3 +805,22 @@ def test_the_keys_command_reaches_the_store_the_server_opens(make_store: Any, ba
         assert "Dr A" in capsys.readouterr().out
         assert main(["keys", "list", "--data-dir", str(data_dir), "--database", "mysql://x"]) == 2
         assert "expected a postgresql:// URL" in capsys.readouterr().err
+
+
+def test_replicas_with_their_own_data_directories_share_one_subject_key_file(
+        make_store: Any, tmp_path: Path) -> None:
+    """``--subject-key-file``: replicas with data directories of their own hash subjects alike
+    (PostgreSQL refuses a replica with another key); a missing file is an error, never a new key."""
+    from service.store.backends import open_store
+
+    first = make_store()  # the first replica made the key in its data directory
+    key_file = first.data_dir / "audit-subject.key"
+    database = first.conninfo if isinstance(first, PostgresStore) else None
+    sid = new_session(first, subject="P-SHARED").id
+    first.audit(actor="key:a", action="read", session_id=sid, subject="P-SHARED")
+    where = first.data_dir if database is None else tmp_path / "replica-2"  # SQLite: the same file
+    with open_store(data_dir=where, database=database, subject_key_file=key_file) as second:
+        assert [e.actor for e in second.list_audit(subject="P-SHARED").items] == ["key:a"]
+        assert not (tmp_path / "replica-2" / "audit-subject.key").exists()  # none of its own
+    with pytest.raises(ValueError, match=r"expected the audit log's subject key file .*found no file"):
+        open_store(data_dir=where, database=database, subject_key_file=tmp_path / "missing.key")
