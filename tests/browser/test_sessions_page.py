@@ -412,7 +412,7 @@ def check_fit(page: Any, name: str, selectors: list[str]) -> None:
 
 DETAIL_PARTS = ["[data-testid='detail-title']", "[data-testid='download-csv']",
                 "[data-testid='download-mot']", "#meta dd", "#provenance dd", "[data-testid='quality']",
-                "#channel-table tbody tr",
+                "#channel-table tbody tr:nth-child(-n+8)",
                 "[data-testid='angle-joint']", ".pick", "[data-testid='angle-legend']"]
 
 

@@ -225,7 +225,10 @@ def summary(session_id: str, rt: RuntimeDep, access: Annotated[Access, requires(
     if stored is not None and stored.version == SUMMARY_VERSION:
         return dict(stored.data)
     if stored is not None:  # an older summary on the stream's clock: rebased once, kept
-        data = summary_rebased(stored.data, float(store.read_series(session_id).t[0]))
+        t = store.read_series(session_id).t
+        if not len(t):
+            return dict(stored.data)
+        data = summary_rebased(stored.data, float(t[0]))
         store.put_summary(session_id, data, version=SUMMARY_VERSION)
         return data
     if session.state is SessionState.RECORDING:
