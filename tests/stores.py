@@ -28,16 +28,17 @@ import psycopg
 import pytest
 
 from service.store import SqliteStore
-from service.store.postgres import PostgresStore
+from service.store.postgres import PostgresStore, describe_url
 
 __all__ = ["BACKENDS", "backend", "database_down", "execute_raw", "make_store", "pg_run_database", "pg_url",
            "postgres_or_skip", "raw_errors", "throwaway_database", "url_with_schema"]
 
 DEFAULT_TEST_DATABASE = "postgresql://127.0.0.1:5432/test"
 BACKENDS = ("sqlite", "postgres")
-HOW_TO_START = ("start PostgreSQL 15 on 127.0.0.1:5432 with trust auth and a database 'test' (Debian: "
-                "apt-get install postgresql, then createdb test; or `docker compose -f deploy/compose.yaml "
-                "up postgres`), or point JOINTANGLES_TEST_DATABASE at one")
+HOW_TO_START = ("start PostgreSQL 15 on 127.0.0.1:5432 with a database 'test' (Debian: apt-get install "
+                "postgresql, then sudo -u postgres createuser --superuser $USER && createdb test; or "
+                "`docker compose -f deploy/compose.yaml up postgres`), or point JOINTANGLES_TEST_DATABASE "
+                "at one (postgresql://USER@HOST:PORT/DB)")
 #: What a raw statement the store's schema refuses raises, on either backend.
 raw_errors = (sqlite3.DatabaseError, psycopg.Error)
 
@@ -52,7 +53,8 @@ def postgres_or_skip(url: str) -> None:
         with psycopg.connect(url, connect_timeout=3, autocommit=True) as conn:
             conn.execute("SELECT 1")
     except psycopg.Error as exc:
-        message = f"PostgreSQL at {url} does not answer ({str(exc).strip()[:200]}): {HOW_TO_START}"
+        message = (f"PostgreSQL at {describe_url(url)} does not answer ({str(exc).strip()[:200]}): "
+                   f"{HOW_TO_START}")
         if os.environ.get("CI", "").lower() == "true":
             pytest.fail(message, pytrace=False)
         pytest.skip(message)
