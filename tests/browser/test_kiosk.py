@@ -37,6 +37,8 @@ SCREEN_PARTS = {
                   "#stop", "#cancel-recording"],
     "summary": ["#summary-title", "#sum-meta", "#print", "#done", "#reset-note", ".tile", "#symmetry li",
                 "#quality li", "#plot-legend", ".plot figcaption", "#plot-knee .uplot", "#plot-hip .uplot"],
+    "summary-none": ["#summary-title", "#sum-meta", "#print", "#done", "#sum-warning", "#sum-none p",
+                     "[data-testid=walk-again]"],
 }
 #: the walk-past cues, read from 3 m: at least this many CSS pixels at 1280x720
 CUE_PX = 36.0
@@ -508,6 +510,7 @@ def test_a_table_that_is_not_validated_is_said_and_too_few_steps_are_said_plainl
         expect(page.get_by_test_id("sum-warning")).to_contain_text("NOT VALIDATED")
         expect(page.get_by_test_id("sum-meta")).to_contain_text("Stop button")
         page.screenshot(path=str(artifact("kiosk-too-few-steps.png")))
+        check_fits(page, "summary-none")
         text = squeeze(check_report(page, "kiosk-report-unvalidated", gait=False))
         assert text.count("NOTVALIDATED") == 1, text  # once on the page, in the reading
         assert squeeze("Not enough steps were seen to describe the walk") in text, text

@@ -502,7 +502,8 @@ function renderSummary() {
     h.textContent = "Not enough steps were seen; please walk past again.";
     const d = document.createElement("p");
     d.className = "muted";
-    d.textContent = s ? `${steps || 0} steps were recognised; at least 4 steps (2 of each leg) are needed, ` +
+    const n = steps || 0;
+    d.textContent = s ? `${n} ${n === 1 ? "step was" : "steps were"} recognised; at least 4 steps (2 of each leg) are needed, ` +
       "walking all the way past the camera." : "No frames were recorded.";
     const again = document.createElement("button");
     again.type = "button";
