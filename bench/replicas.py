@@ -94,9 +94,9 @@ def servers(core: int, streams: int) -> Iterator[tuple[str, str, dict[str, int]]
                 _wait_health(f"http://127.0.0.1:{port}")
             yield f"127.0.0.1:{port_a}", f"127.0.0.1:{port_b}", {n: p.pid for n, p in procs.items()}
         finally:
-            for proc in procs.values():
+            for proc in reversed(procs.values()):  # the replicas first, then Redis
                 proc.terminate()
-            for proc in procs.values():
+            for proc in reversed(procs.values()):
                 try:
                     proc.wait(15)
                 except subprocess.TimeoutExpired:
@@ -144,7 +144,8 @@ async def ingest(addr: str, i: int, run: Run, stop: asyncio.Event) -> None:
                 j = k % REC.n_frames
                 frame = {"t": k * period, "R": R32[j].tobytes(), "root": None}
                 await ws.send(msgpack.packb(frame, use_bin_type=True))
-                run.sent += 1
+                if run.window[0] <= time.time_ns() / 1e6 <= run.window[1]:
+                    run.sent += 1
                 k += 1
         finally:
             drain.cancel()
@@ -205,7 +206,7 @@ def summary(run: Run, streams: int, seconds: float, cpu: dict[str, float]) -> di
         return float(np.percentile(np.asarray(list(values)), q)) if len(values) else float("nan")
 
     expected = streams * run.rate * seconds
-    return {"streams": streams, "rate_hz": run.rate, "refused": run.refused,
+    return {"streams": streams, "rate_hz": run.rate, "refused": run.refused, "sent": run.sent / expected,
             "same_p50_ms": pct(same.values(), 50), "same_p99_ms": pct(same.values(), 99),
             "cross_p50_ms": pct(cross.values(), 50), "cross_p99_ms": pct(cross.values(), 99),
             "added_p50_ms": float(np.percentile(added, 50)), "added_p99_ms": float(np.percentile(added, 99)),

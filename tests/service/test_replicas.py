@@ -10,7 +10,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from contextlib import closing
+from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -38,6 +38,7 @@ from service.server.settings import Settings, SettingsError
 from service.source_spec import NO_SOURCE, source_kind
 from service.store import Role, SqliteStore
 from tests.redis_fixtures import key_prefix, require_redis, throwaway_redis
+from tests.service.ingest_clients import R32, REC, closed_with, next_text, rot_frame, soma_hello
 from tests.service.serving import bearer, free_port, instance, running, wait_for
 
 
@@ -114,8 +115,9 @@ def listed(http: httpx.Client, stream_id: str, headers: Headers = None) -> dict[
     return None
 
 
-def wait_listed(http: httpx.Client, stream_id: str, headers: Headers = None) -> dict[str, Any]:
-    wait_for(lambda: (e := listed(http, stream_id, headers)) is not None and e["ready"], 60,
+def wait_listed(http: httpx.Client, stream_id: str, headers: Headers = None, *,
+                ready: bool = True) -> dict[str, Any]:
+    wait_for(lambda: (e := listed(http, stream_id, headers)) is not None and (e["ready"] or not ready), 60,
              f"{stream_id} in {http.base_url}'s /api/streams")
     entry = listed(http, stream_id, headers)
     assert entry is not None
@@ -124,6 +126,22 @@ def wait_listed(http: httpx.Client, stream_id: str, headers: Headers = None) -> 
 
 def frames(ws: ClientConnection, n: int, timeout: float = 15) -> list[dict[str, Any]]:
     return [decode_frame(ws.recv(timeout=timeout)) for _ in range(n)]
+
+
+@contextmanager
+def open_ingest(addr: str, hello: dict[str, Any]) -> Iterator[tuple[ClientConnection, dict[str, Any]]]:
+    """An ingest connection that sent ``hello``, and the server's answer to it."""
+    with connect(f"ws://{addr}/ws/ingest") as ws:
+        ws.send(json.dumps(hello))
+        yield ws, json.loads(ws.recv(timeout=30))
+
+
+def next_frame(ws: ClientConnection, timeout: float) -> dict[str, Any]:
+    """The next binary angle frame (text messages in between are skipped)."""
+    while True:
+        message = ws.recv(timeout=timeout)
+        if isinstance(message, bytes):
+            return decode_frame(message)
 
 
 def contiguous(seqs: list[int]) -> bool:
@@ -170,6 +188,39 @@ def test_a_stream_produced_on_a_is_watched_on_b_every_frame_in_order(tmp_path: P
             with connect(f"ws://{addr_a}/ws/streams/{shared}") as ws:  # A's own name for its live stream
                 assert json.loads(ws.recv(timeout=30))["stream"] == "live"
             wait_for(lambda: b.app.state.runtime.bus.health()["relays"] == 0, 10, "B to stop relaying")
+
+
+def test_a_patient_ingesting_on_a_is_watched_on_b_frame_by_frame(tmp_path: Path, redis_url: str,
+                                                                  prefix: str) -> None:
+    """Every frame in order, none lost: each is sent only once the previous one reached B's viewer."""
+    with closing(SqliteStore(tmp_path / "a")) as store_a, closing(SqliteStore(tmp_path / "b")) as store_b:
+        a, b = replica(redis_url, prefix, store_a), replica(redis_url, prefix, store_b)
+        with running(a.app) as addr_a, running(b.app) as addr_b, \
+                httpx.Client(base_url=f"http://{addr_b}", timeout=30) as http_b, \
+                open_ingest(addr_a, soma_hello(stream="patient-1")) as (ingest, ready):
+            assert ready["type"] == "ready"
+            assert wait_listed(http_b, "patient-1", ready=False)["replica"] == a.name
+            with connect(f"ws://{addr_b}/ws/streams/patient-1") as viewer:
+                channel = f"{prefix}frames:patient-1"
+                client = redis.Redis.from_url(redis_url)
+                wait_for(lambda: dict(client.pubsub_numsub(channel)).get(channel.encode(), 0) >= 1, 30,
+                         "B to subscribe to the stream's channel")
+                client.close()
+                got = []
+                for k in range(REC.n_frames):
+                    ingest.send(rot_frame(k))
+                    got.append(next_frame(viewer, timeout=15))
+                assert [f["seq"] for f in got] == list(range(REC.n_frames))
+                table = load_table("soma_gemx")
+                offline = extract_batch(table, R32.astype(np.float64), REC.t, segments=REC.segments,
+                                        rest=REC.rest)
+                np.testing.assert_allclose([f["t"] for f in got], REC.t)
+                np.testing.assert_allclose(np.stack([f["angles"] for f in got]), offline.angles, atol=1e-3,
+                                           equal_nan=True)
+                ingest.close()  # the patient leaves: B's viewer is told, then closed
+                assert next_text(viewer, "end", timeout=15)["stream"] == "patient-1"
+                assert closed_with(viewer, timeout=15)[0] == 1001
+            wait_for(lambda: listed(http_b, "patient-1") is None, 15, "patient-1 to leave B's registry")
 
 
 def test_a_ticket_issued_by_a_opens_a_socket_on_b_once(tmp_path: Path, redis_url: str, prefix: str) -> None:

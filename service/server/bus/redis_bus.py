@@ -106,9 +106,10 @@ class RedisBus:
         return True
 
     async def start(self, streams: dict[str, LiveStream]) -> None:
+        # health checks: a subscriber that only reads would not notice a vanished host otherwise
         self._client = aioredis.Redis.from_url(self.url, socket_timeout=_TIMEOUT_S,
                                                socket_connect_timeout=_TIMEOUT_S,
-                                               retry=AsyncRetry(NoBackoff(), 0))
+                                               retry=AsyncRetry(NoBackoff(), 0), health_check_interval=5)
         self._streams = streams
         for sid, stream in list(streams.items()):
             self.attach(sid, stream)
