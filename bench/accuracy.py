@@ -10,7 +10,11 @@ same landmarker, frames and media times); then, from those landmarks:
 - ``live``: the causal fit, as the live worker runs it;
 - ``offline f-30%`` / ``f+30%``: the offline fit with the assumed focal length changed;
 - ``rig``: the landmark rig (``mediapipe:rig``);
-- ``naive``: the scorer's naive 3-point formulas on the same MediaPipe world landmarks.
+- ``naive``: the scorer's naive 3-point formulas on the same MediaPipe world landmarks;
+- ``fit 3-point``: those formulas on the offline fit's own skeleton markers (a diagnostic: the
+  same fitted poses read as unsigned 3-point angles instead of through the table, which shows
+  how much of an error is the fitted limb's 3D angle and how much its split into flexion and
+  ab/adduction).
 
 Every variant goes through the same extractor (6 Hz causal Butterworth) and is scored by the
 trial's own scorer (``--scorer``, default ``../shared/tools/score_balancing.py``) at its best
@@ -35,7 +39,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.bodyfit import BodyFitter, fit_sequence  # noqa: E402
+from core.bodyfit import BodyFitter, FitFrame, fit_sequence  # noqa: E402
+from core.bodyfit.kinematics import Kinematics  # noqa: E402
+from core.bodyfit.skeleton import MARKERS, BodyShape, estimate_shape  # noqa: E402
 from core.extractor import extract_batch  # noqa: E402
 from core.filters import FilterSpec  # noqa: E402
 from core.io.motfile import write_angles  # noqa: E402
@@ -71,14 +77,32 @@ def angles_mot(out: Path, table: str, R: np.ndarray, t: np.ndarray, root: np.nda
     return out
 
 
-def variants(t: np.ndarray, marks: list[Landmarks | None], out: Path) -> dict[str, Path]:
-    """Each variant's angles written as a .mot under ``out``."""
+def fitted_markers(fits: list[FitFrame], shape: BodyShape) -> np.ndarray:
+    """The fitted skeleton's markers as MediaPipe-indexed points ``[T, 33, 3]`` (camera frame,
+    metres; NaN where a frame or landmark has none)."""
+    kin = Kinematics(shape)
+    out = np.full((len(fits), 33, 3), np.nan)
+    for i, fit in enumerate(fits):
+        if fit.valid and fit.pose is not None:
+            X = kin.pose(fit.pose.R_root, fit.pose.t_root, fit.pose.q).markers
+            out[i, [lm for lm, _, _ in MARKERS]] = X
+    return out
+
+
+def variants(t: np.ndarray, marks: list[Landmarks | None], out: Path) -> tuple[dict[str, Path], np.ndarray]:
+    """Each variant's angles written as a .mot under ``out``, and the offline fit's markers."""
     files: dict[str, Path] = {}
+    markers = np.full((len(t), 33, 3), np.nan)
     for label, factor in (("offline", 0.9), ("offline f-30%", 0.63), ("offline f+30%", 1.17)):
         obs = [None if m is None else observation_of(m, focal_factor=factor) for m in marks]
-        fits = fit_sequence(t, obs)
+        seen = [o for o in obs if o is not None]
+        shape = (estimate_shape(np.stack([o.world for o in seen]), np.stack([o.visibility for o in seen]))
+                 if seen else None)
+        fits = fit_sequence(t, obs, shape=shape)
         files[label] = angles_mot(out / f"{label}.mot", "mediapipe_fit", np.stack([f.R for f in fits]), t,
                                   np.stack([f.root for f in fits]))
+        if label == "offline" and shape is not None:
+            markers = fitted_markers(fits, shape)
     fitter, R, root = BodyFitter(), [], []
     for ti, m in zip(t, marks, strict=True):
         if m is None:
@@ -92,7 +116,7 @@ def variants(t: np.ndarray, marks: list[Landmarks | None], out: Path) -> dict[st
     files["live"] = angles_mot(out / "live.mot", "mediapipe_fit", np.stack(R), t, np.stack(root))
     world = np.stack([np.full((33, 3), np.nan) if m is None else m.world[:, :3] for m in marks])
     files["rig"] = angles_mot(out / "rig.mot", "mediapipe_landmarks", rig_rotations(world), t, None)
-    return files
+    return files, markers
 
 
 def load_scorer(path: Path) -> ModuleType:
@@ -104,20 +128,21 @@ def load_scorer(path: Path) -> ModuleType:
     return module
 
 
-def score(scorer: ModuleType, files: dict[str, Path], world: np.ndarray) -> dict[str, Any]:
+def score(scorer: ModuleType, files: dict[str, Path], world: np.ndarray, markers: np.ndarray
+          ) -> dict[str, Any]:
     ref = scorer.load_reference(scorer.DEFAULT_REF)
     n = len(next(iter(ref.values())))
     args = SimpleNamespace(max_shift=10, lag=None)
     out = {label: scorer.score_all(scorer.load_prediction(str(p), n, 60.0, False), ref, args)
            for label, p in files.items()}
-    naive = scorer.naive_angles(world)
-    pred = {}
-    for c, v in naive.items():
-        w = np.full(n, np.nan)
-        k = min(n, len(v))
-        w[:k] = v[:k]
-        pred[c] = w
-    out["naive"] = scorer.score_all(pred, ref, args)
+    for label, points in (("naive", world), ("fit 3-point", markers)):
+        pred = {}
+        for c, v in scorer.naive_angles(points).items():
+            w = np.full(n, np.nan)
+            k = min(n, len(v))
+            w[:k] = v[:k]
+            pred[c] = w
+        out[label] = scorer.score_all(pred, ref, args)
     return out
 
 
@@ -151,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
             t, marks, spf = landmarks(video, model)
             world = np.stack([np.full((33, 3), np.nan) if m is None else m.world[:, :3] for m in marks])
             with tempfile.TemporaryDirectory() as tmp:
-                scores = score(scorer, variants(t, marks, Path(tmp)), world)
+                files, markers = variants(t, marks, Path(tmp))
+                scores = score(scorer, files, world, markers)
             report(video.stem, model, scores, spf)
     return 0
 
