@@ -204,8 +204,9 @@ class PostgresStore:
             row = conn.execute("SELECT value FROM store_meta WHERE name = 'subject_key_check'").fetchone()
         if row is None or row["value"] != check:
             raise StoreError(f"PostgreSQL {self.url_description}: the audit log's subject key in "
-                             f"{self.data_dir} is not the one this database was created with; copy "
-                             f"audit-subject.key from the first replica's data directory")
+                             f"{self.data_dir} is not the one this database was created with; every "
+                             f"replica needs the same one: --subject-key-file with the first replica's "
+                             f"audit-subject.key, or a copy of it in this data directory")
 
     def _ref(self, subject: str | None) -> str | None:
         return None if subject is None else subject_ref(self._subject_key, subject)

@@ -665,7 +665,7 @@ def test_pg_replicas_share_sessions_and_an_invite_is_consumed_once(pg_url: str, 
 def test_pg_a_replica_with_another_subject_key_is_refused(pg_url: str, tmp_path: Path) -> None:
     PostgresStore(pg_url, data_dir=tmp_path / "one").close()
     with pytest.raises(StoreError, match=r"subject key in .*two is not the one this database was created "
-                                         r"with; copy audit-subject\.key"):
+                                         r"with; every replica needs the same one: --subject-key-file"):
         PostgresStore(pg_url, data_dir=tmp_path / "two")
     key = (tmp_path / "one" / "audit-subject.key").read_bytes()
     (tmp_path / "two" / "audit-subject.key").write_bytes(key)
