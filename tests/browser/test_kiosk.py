@@ -248,9 +248,10 @@ def check_summary(page: Any, cadence: float) -> dict[str, Any]:
     assert "Right" in legend and "solid" in legend and "Left" in legend and "dashed" in legend, legend
     # a loaded machine may start the recording late and lose a first cycle: the verdict then
     # follows the server's symmetry check (test_kiosk_report.py tests the refusal itself)
-    knee = page.get_by_test_id("sym-knee").inner_text()
-    expected = "symmetric" if gait["symmetry"]["assessed"] else "not enough data"
-    assert expected in knee, (knee, gait)
+    if gait["symmetry"]["assessed"]:
+        assert "symmetric" in page.get_by_test_id("sym-knee").inner_text()
+    else:
+        expect(page.get_by_test_id("sym-verdict")).to_contain_text("No left/right comparison")
     assert "% of frames had a person in view" in page.get_by_test_id("quality-valid").inner_text()
     assert page.get_by_test_id("sum-none").is_hidden()
     return summary

@@ -554,8 +554,11 @@ function renderFigures(s) {
     // no verdict and no percentage: the data cannot support a left/right comparison
     li(sym, `No left/right comparison: ${check.message}.`, "sym-verdict");
     sym.lastChild.classList.add("alert");
-    li(sym, `Knee: right ${sideRom(g, "r", "knee_rom_deg")}, left ${sideRom(g, "l", "knee_rom_deg")}`, "sym-knee");
-    li(sym, `Hip: right ${sideRom(g, "r", "hip_rom_deg")}, left ${sideRom(g, "l", "hip_rom_deg")}`, "sym-hip");
+    const none = "not enough data";
+    if (sideRom(g, "r", "knee_rom_deg") !== none || sideRom(g, "l", "knee_rom_deg") !== none) { // else: said above
+      li(sym, `Knee: right ${sideRom(g, "r", "knee_rom_deg")}, left ${sideRom(g, "l", "knee_rom_deg")}`, "sym-knee");
+      li(sym, `Hip: right ${sideRom(g, "r", "hip_rom_deg")}, left ${sideRom(g, "l", "hip_rom_deg")}`, "sym-hip");
+    }
   }
 
   const q = s.quality || {};
