@@ -25,7 +25,7 @@ in the thread pool); its socket is closed on the loop that opened it.
 Ingest and camera sockets (``kind="ingest"``, ``service.server.ingest.link.run_link``) register
 too, with the invite's session when an invite opened them: they end on a revoked key or an
 expired or revoked invite (1008, an ``error`` first), never on their session's stop, which their
-own close causes (``invite_stream_ended``).
+own close causes (``invite_stream_ended``), except a clinician's stop (``end_feeders``, 1000).
 """
 
 from __future__ import annotations
@@ -125,6 +125,15 @@ class Grants:
         """End the sockets watching ``session_id`` (it stopped, ...); how many (ingest sockets
         feeding it are left alone)."""
         found = [g for g in self.snapshot() if g.session_id == session_id and g.kind == VIEWER]
+        for g in found:
+            g.end(CLOSE_ENDED, reason)
+        return len(found)
+
+    def end_feeders(self, session_id: str, reason: str) -> int:
+        """End the ingest and camera sockets feeding ``session_id`` (an invite's, when a clinician
+        stopped its session: the patient's page is told, 1000, instead of streaming on unrecorded);
+        how many."""
+        found = [g for g in self.snapshot() if g.session_id == session_id and g.kind == INGEST]
         for g in found:
             g.end(CLOSE_ENDED, reason)
         return len(found)

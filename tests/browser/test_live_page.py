@@ -15,6 +15,7 @@ from urllib.parse import parse_qs, urlsplit
 import httpx
 import msgpack
 import numpy as np
+import pytest
 
 from core.io.recording import Recording, save_recording
 from core.synthetic import pose_from_angles, squat_angles
@@ -22,6 +23,7 @@ from core.tables import load_table
 from service.capture.worker import WorkerConfig
 from service.store import Role
 from tests.browser.conftest import ROOT, SocketLog, artifact, guarded_page, replay
+from tests.browser.layout import font_px, layout_problems
 from tests.service.serving import free_port
 
 SQUAT = ROOT / "examples" / "squat_soma.npz"
@@ -204,8 +206,8 @@ def test_a_patient_link_records_their_own_session_from_their_webcam(browser: Any
             page.get_by_test_id("invite-create").click()
             page.wait_for_function("document.querySelector('[data-testid=invite-link]').value !== ''")
             link = page.input_value("[data-testid=invite-link]")
-        assert link.startswith(f"{server.base}/live?session=") and "targets=knee_angle%3A70-100" in link
-        session_id = parse_qs(urlsplit(link).query)["session"][0]
+        assert link.startswith(f"{server.base}/live#session=") and "targets=knee_angle%3A70-100" in link
+        session_id = parse_qs(urlsplit(link).fragment)["session"][0]
         with guarded_page(camera_browser, "live-patient", permissions=["camera"]) as (page, _):
             log = SocketLog()
             log.attach(page)
@@ -213,7 +215,7 @@ def test_a_patient_link_records_their_own_session_from_their_webcam(browser: Any
             page.wait_for_function(ANSWERED, timeout=60000)
             assert not page.is_visible("#key-dialog")  # the link is all a patient needs
             assert page.is_disabled("[data-testid=source]") and page.is_hidden("[data-testid=invite-button]")
-            assert "70–100" in page.inner_text("[data-testid=band-knee_angle_r]")  # the clinician's band
+            assert "70–100" in page.inner_text("[data-testid=target-line]")  # the clinician's band
             page.get_by_test_id("finish").click()
             page.wait_for_function("window.live.streamState === 'finished'")
         http = httpx.Client(base_url=server.base, headers={"Authorization": f"Bearer {clinician}"})
@@ -243,7 +245,7 @@ def test_a_target_band_set_by_the_clinician_says_inside_or_outside_in_words(brow
         page.fill("[data-testid=target-hi-knee_angle]", "320")
         page.click("#targets-apply")
         page.wait_for_function("document.querySelector('[data-testid=band-knee_angle_r]').textContent"
-                               ".includes('BELOW TARGET')", timeout=5000)
+                               ".includes('BELOW target 300–320°')", timeout=5000)
         assert "targets=knee_angle%3A300-320" in page.url  # the link carries the clinician's band
 
 
@@ -261,7 +263,8 @@ def test_the_server_camera_preview_shows_the_image_with_the_skeleton(browser: An
             let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; })()""")
         assert page.is_hidden("[data-testid=video]")
         assert "geometric" in page.inner_text("[data-testid=warning]")  # MediaPipe: not validated
-        assert "not validated" in page.inner_text("[data-testid=card-knee_angle_r]").lower()
+        body = page.inner_text("body")
+        assert body.lower().count("not validated") == 1, body  # once per screen, not on every card
         page.screenshot(path=str(artifact("live-preview.png")))
     assert drawn > 200, "no skeleton was drawn over the preview"
 
@@ -283,3 +286,62 @@ def test_nobody_in_view_blanks_the_numbers_and_says_so(browser: Any, serve: Any)
     assert "No person in view" in banner
     assert values and all(v == "—" for v in values), values
     assert any(v != "—" for v in again)
+
+
+WALK = ROOT / "examples" / "walk_soma.npz"
+SIZES = [(1280, 720), (1920, 1080), (390, 844)]
+CLINICIAN_PARTS = ["#source", "#exercise", "#targets-button", "#status", "[data-testid=camera]", ".reps",
+                   "#reset-reps", ".card h3", ".card .value", ".card.has-target .band", "#chart"]
+
+
+def whole_page(page: Any, size: tuple[int, int]) -> None:
+    """On a phone the page scrolls (it is one column): make the viewport as tall as the page, so
+    that "inside the viewport" means "reachable by scrolling, not cut or covered" (nothing on a
+    narrow page is sized by the viewport's height)."""
+    if size[0] < 1000:
+        height = page.evaluate("document.documentElement.scrollHeight")
+        page.set_viewport_size({"width": size[0], "height": max(size[1], height)})
+        page.wait_for_timeout(300)
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+@pytest.mark.parametrize("exercise", ["squat", "gait"])
+def test_the_clinician_screen_fits_with_nothing_clipped_or_covered(browser: Any, serve: Any, exercise: str,
+                                                                   size: tuple[int, int]) -> None:
+    with serve(replay(WALK if exercise == "gait" else SQUAT), no_auth=True) as server, \
+            guarded_page(browser, f"live-fit-{exercise}-{size[0]}", viewport=size) as (page, _):
+        page.goto(f"{server.base}/live?exercise={exercise}")
+        page.wait_for_function("window.live.latest && window.live.latest.valid", timeout=15000)
+        page.wait_for_timeout(600)
+        camera = page.eval_on_selector("[data-testid=camera]", "e => e.getBoundingClientRect().height")
+        whole_page(page, size)
+        problems = layout_problems(page, CLINICIAN_PARTS if exercise == "squat"
+                                   else [p for p in CLINICIAN_PARTS if "has-target" not in p])
+        page.screenshot(path=str(artifact(f"live-clinician-{exercise}-{size[0]}x{size[1]}.png")))
+        text = page.inner_text("body")
+        assert not problems, problems
+        assert camera > 150, f"the camera box is {camera} px high"
+        assert page.is_hidden("[data-testid=diag]")  # diagnostics only with ?diag=1
+        assert "--preview" not in text and ") (" not in text, text
+        if exercise == "squat":
+            cue, number = font_px(page, ".card.has-target .cue-word"), font_px(page, ".card .value")
+            if size == (1280, 720):
+                assert cue >= 36, cue
+            assert cue >= 0.75 * number, (cue, number)  # as prominent as the number
+
+
+def test_no_person_in_view_moves_nothing(browser: Any, serve: Any) -> None:
+    boxes = ("Array.from(document.querySelectorAll('.card, .reps, #chart')).map(e => { "
+             "const r = e.getBoundingClientRect(); "
+             "return [r.left, r.top, r.width, r.height].map(Math.round); })")
+    with serve(replay(WALK, speed=2.0), no_auth=True) as server, \
+            guarded_page(browser, "live-nobody-still") as (page, _):
+        page.goto(f"{server.base}/live?exercise=gait")
+        page.wait_for_function("window.live.latest && window.live.latest.valid", timeout=15000)
+        page.wait_for_timeout(300)
+        before = page.evaluate(boxes)
+        page.wait_for_function("!document.querySelector('[data-testid=banner]').hidden "
+                               "&& document.querySelector('[data-testid=banner]').textContent"
+                               ".includes('No person')", timeout=20000)
+        during = page.evaluate(boxes)
+    assert before == during, ("the 'No person in view' banner moved the layout", before, during)

@@ -69,9 +69,13 @@ class InviteCreate(BaseModel):
 class InviteOut(BaseModel):
     invite_id: str
     session_id: str
-    token: str = Field(description="shown once; put it in the patient's link as ?invite=")
+    token: str = Field(description="shown once; the patient's link carries it in its fragment")
     scopes: list[str]
     expires_at: float
+    link: str = Field("", description="the patient's page: <public URL>/live#session=<id>&invite=<token>; "
+                                      "the token is in the fragment, which a browser never sends")
+    link_warning: str | None = Field(None, description="why a patient's device may not reach `link` "
+                                                       "(a loopback address), else null")
 
 
 class SessionPage(BaseModel):

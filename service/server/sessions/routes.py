@@ -10,13 +10,15 @@ session the caller may not act on answers 404, as a missing one); what recording
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import json
 import tempfile
 from pathlib import Path
 from typing import Annotated, Any
+from urllib.parse import urlencode, urlsplit
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import PlainTextResponse, Response
 
 from core.extractor import blank_implausible
@@ -58,7 +60,9 @@ from service.store import (
     Store,
 )
 
-__all__ = ["router"]
+__all__ = ["STOPPED_BY_CLINICIAN", "patient_link", "router"]
+
+STOPPED_BY_CLINICIAN = "the session stopped: the clinician ended it"  # to an invite's own socket
 
 router = APIRouter()
 
@@ -163,6 +167,7 @@ def stop(session_id: str, rt: RuntimeDep,
                                  f"the frames stored before the failure can be read") from None
     finally:
         rt.grants.end_session(session_id, "the session stopped")
+        rt.grants.end_feeders(session_id, STOPPED_BY_CLINICIAN)
     store.audit(actor=access.actor, action="stop", session_id=session_id, subject=session.subject)
     if store.get_session(session_id).n_frames:
         summarise_session(store, session_id, latency_ms=active.latency_ms)
@@ -170,10 +175,11 @@ def stop(session_id: str, rt: RuntimeDep,
 
 
 @router.post("/api/sessions/{session_id}/invites", tags=["sessions"], status_code=201)
-def invite(session_id: str, body: InviteCreate, rt: RuntimeDep,
+def invite(session_id: str, body: InviteCreate, rt: RuntimeDep, request: Request,
            access: Annotated[Access, requires("read_sessions")]) -> InviteOut:
     """A link token for a patient at home: only this session's camera or landmark ingest and
-    its own angle stream (``/ws/sessions/{id}?invite=...``), until it expires."""
+    its own angle stream (``/ws/sessions/{id}?invite=...``), until it expires. ``link`` is the
+    patient's page on ``--public-url`` (else the address this request came to)."""
     store = rt.store
     session = _get(store, session_id)
     try:
@@ -183,8 +189,27 @@ def invite(session_id: str, body: InviteCreate, rt: RuntimeDep,
     record, token = store.create_invite(session_id, ttl_s=body.ttl_s, scopes=scopes)
     store.audit(actor=access.actor, action="invite", session_id=session_id, subject=session.subject,
                 detail={"invite": record.id, "scopes": sorted(s.value for s in scopes)})
+    link, warning = patient_link(rt.settings.public_url or str(request.base_url), session_id, token)
     return InviteOut(invite_id=record.id, session_id=session_id, token=token,
-                     scopes=sorted(s.value for s in scopes), expires_at=record.expires_at)
+                     scopes=sorted(s.value for s in scopes), expires_at=record.expires_at,
+                     link=link, link_warning=warning)
+
+
+def patient_link(base: str, session_id: str, token: str) -> tuple[str, str | None]:
+    """The patient's page for an invite, ``<base>/live#session=<id>&invite=<token>``, and a warning
+    when ``base`` is a loopback address (only this machine can open it). The token goes in the
+    fragment: a browser never sends a fragment, so it stays out of server and proxy logs."""
+    base = base.rstrip("/")
+    fragment = urlencode({"session": session_id, "invite": token})
+    host = (urlsplit(base).hostname or "").lower()
+    try:
+        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        loopback = False
+    warning = (f"this link points at {host}, this computer's own loopback address: a patient's "
+               "device cannot open it. Start the service with --public-url <the address patients "
+               "use> (JOINTANGLES_PUBLIC_URL)") if loopback else None
+    return f"{base}/live#{fragment}", warning
 
 
 @router.get("/api/sessions", tags=["sessions"])

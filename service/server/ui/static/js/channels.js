@@ -5,20 +5,45 @@
 // applies to both sides. Angles are degrees, positive as the hello's `positive` says.
 
 export const EXERCISES = {
-  squat: { label: "Squats", joints: ["knee_angle", "hip_flexion"], targets: { knee_angle: [80, 100] } },
-  sit_to_stand: { label: "Sit to stand", joints: ["knee_angle", "hip_flexion"], targets: {} },
-  knee_extension: { label: "Seated knee extension", joints: ["knee_angle"], targets: { knee_angle: [0, 10] } },
-  shoulder_flexion: { label: "Shoulder flexion", joints: ["arm_flex"], targets: { arm_flex: [150, 180] } },
-  shoulder_abduction: { label: "Shoulder abduction", joints: ["arm_add"], targets: {} },
-  elbow_flexion: { label: "Elbow flexion", joints: ["elbow_flex"], targets: { elbow_flex: [120, 150] } },
-  gait: { label: "Walking", joints: ["knee_angle", "hip_flexion", "ankle_angle"], targets: {} },
-  trunk: { label: "Trunk", joints: ["lumbar_extension", "lumbar_bending", "lumbar_rotation"], targets: {} },
+  squat: { label: "Squats", joints: ["knee_angle", "hip_flexion"], targets: { knee_angle: [80, 100] },
+    instruction: "Face the camera, whole body in view. Bend your knees until the screen says IN RANGE, then stand up." },
+  sit_to_stand: { label: "Sit to stand", joints: ["knee_angle", "hip_flexion"], targets: {},
+    instruction: "Sit on a chair side-on to the camera. Stand up fully, then sit down again slowly." },
+  knee_extension: { label: "Seated knee extension", joints: ["knee_angle"], targets: { knee_angle: [0, 10] },
+    instruction: "Sit side-on to the camera. Straighten your knee until the screen says IN RANGE, then lower it." },
+  shoulder_flexion: { label: "Shoulder flexion", joints: ["arm_flex"], targets: { arm_flex: [150, 180] },
+    instruction: "Stand side-on to the camera. Raise your straight arm forwards and up, then lower it." },
+  shoulder_abduction: { label: "Shoulder abduction", joints: ["arm_add"], targets: {},
+    instruction: "Face the camera. Raise your straight arm out to the side and up, then lower it." },
+  elbow_flexion: { label: "Elbow flexion", joints: ["elbow_flex"], targets: { elbow_flex: [120, 150] },
+    instruction: "Stand side-on to the camera. Bend your elbow to bring your hand to your shoulder, then straighten it." },
+  gait: { label: "Walking", joints: ["knee_angle", "hip_flexion", "ankle_angle"], targets: {},
+    instruction: "Walk across the camera's view at your usual pace, from one side to the other." },
+  trunk: { label: "Trunk", joints: ["lumbar_extension", "lumbar_bending", "lumbar_rotation"], targets: {},
+    instruction: "Face the camera. Bend and turn your trunk slowly, as your clinician showed you." },
 };
 
 export function jointOf(name) { return name.replace(/_(r|l)$/, ""); }
 export function sideOf(name) {
   const m = name.match(/_(r|l)$/);
   return m ? (m[1] === "r" ? "right" : "left") : null;
+}
+
+/** A channel's label in parts: `name` ("Hip flexion"), `qualifier` (what the label's last bracket
+ * says: "thigh to gravity-levelled pelvis", or ""), `side` ("right" | "left" | null), `full`
+ * ("Hip flexion, right") and `short` ("Hip flexion"). A side the label names already is not
+ * repeated, and a bracket is never split from its partner. */
+export function labelOf(channel) {
+  const side = sideOf(channel.name);
+  let text = (channel.label || channel.name).trim();
+  let qualifier = "";
+  const m = text.match(/^(.*?)\s*\(([^()]*)\)\s*$/);
+  if (m && m[1]) {
+    if (["right", "left"].includes(m[2].trim().toLowerCase())) text = m[1];
+    else { text = m[1]; qualifier = m[2].trim(); }
+  }
+  const named = side && new RegExp(`\\b${side}\\b`, "i").test(text);
+  return { name: text, qualifier, side, short: text, full: side && !named ? `${text}, ${side}` : text };
 }
 
 /** The hello's channels that belong to `joints`, in the order of `joints`, right before left. */
@@ -66,6 +91,8 @@ export function bandState(value, band) {
 }
 
 export const BAND_WORDS = { inside: "IN RANGE", below: "BELOW TARGET", above: "ABOVE TARGET" };
+/** The same in one or two words, for a narrow card whose next line says "target 80–100°". */
+export const BAND_SHORT = { inside: "IN RANGE", below: "BELOW", above: "ABOVE" };
 
 export function fmt(value, digits = 0) {
   return Number.isFinite(value) ? value.toFixed(digits) : "—";

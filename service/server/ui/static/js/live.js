@@ -3,26 +3,37 @@
 // camera image with the estimator's skeleton.
 //
 // URL: ?source=server|webcam|jpeg|stream:<id>  &exercise=<EXERCISES key>  &targets=knee_angle:80-100
-//      &session=<id>&invite=<token> (a patient's link: their own webcam, nothing else)  &diag=0
+//      &diag=1 (the diagnostics box; off by default)
+// A patient's link: /live#session=<id>&invite=<token>&exercise=...&targets=... (the fragment is
+// never sent to a server, so the token stays out of logs; `?invite=` is still read). It opens the
+// patient's screen: the exercise's name and instruction, one big cue, the target band, the count
+// and "Finish"; their own webcam, nothing else (body.patient; `.clinician-only` is not shown).
 // Every number is blanked, with the reason in words, when the stream stalls or no person is seen.
 // `window.live` holds the state and the diagnostics (for tests and the benchmark).
 
 import { Api, signIn } from "./api.js";
 import { AngleStream } from "./stream.js";
-import { BAND_WORDS, EXERCISES, bandState, channelsFor, fmt, formatTargets, parseTargets, sideOf, trustOf }
-  from "./channels.js";
+import { BAND_SHORT, BAND_WORDS, EXERCISES, bandState, channelsFor, fmt, formatTargets, jointOf, labelOf, parseTargets,
+  sideOf, trustOf } from "./channels.js";
 import { LiveChart } from "./chart.js";
 import { clearSkeleton, drawSkeleton } from "./skeleton.js";
 import { BrowserPose, JpegSender, LandmarkSender, nowS, openWebcam } from "./webcam.js";
 
 const $ = (id) => document.getElementById(id);
-const params = new URLSearchParams(location.search);
-const invite = params.get("invite") || "";
+const query = new URLSearchParams(location.search);
+const fragment = new URLSearchParams(location.hash.slice(1));
+/** A page parameter: the fragment's (a patient's link) before the query's. */
+const param = (name) => fragment.get(name) ?? query.get(name);
+const has = (name) => fragment.has(name) || query.has(name);
+const invite = param("invite") || "";
+const patient = Boolean(invite);
 const api = new Api({ invite });
 
 const state = {
-  source: params.get("source") || (invite ? "webcam" : "server"),
-  exercise: EXERCISES[params.get("exercise")] ? params.get("exercise") : "squat",
+  patient,
+  source: patient ? "webcam" : param("source") || "server",
+  exercise: EXERCISES[param("exercise")] ? param("exercise") : "squat",
+  t0: null, // the stream's first frame time seen since its hello (the chart's x = 0)
   targets: null, // joint -> [lo, hi]
   hello: null,
   shown: [], // channels on screen: {index, name, label, side, role, clinical}
@@ -54,11 +65,12 @@ function fillExercises() {
     updateUrl();
     layout();
   };
-  const fromUrl = parseTargets(params.get("targets"));
-  state.targets = params.has("targets") ? fromUrl : { ...EXERCISES[state.exercise].targets };
+  const fromUrl = parseTargets(param("targets"));
+  state.targets = has("targets") ? fromUrl : { ...EXERCISES[state.exercise].targets };
 }
 
 function updateUrl() {
+  if (patient) return; // a patient's link stays as it came (a reload resumes the session)
   const q = new URLSearchParams(location.search);
   q.set("exercise", state.exercise);
   q.set("source", state.source);
@@ -93,7 +105,8 @@ function fillTargetRows() {
   rows.replaceChildren();
   for (const joint of EXERCISES[state.exercise].joints) {
     const [lo, hi] = state.targets[joint] || ["", ""];
-    const label = state.hello?.channels.find((c) => c.name.startsWith(joint))?.label || joint;
+    const ch = state.hello?.channels.find((c) => jointOf(c.name) === joint);
+    const label = ch ? labelOf(ch).name : joint; // one band for both sides: no side in the name
     const row = document.createElement("div");
     row.className = "row";
     row.dataset.joint = joint;
@@ -117,43 +130,78 @@ function layout() {
   if (chart) { chart.destroy(); chart = null; }
   if (!hello) return;
   state.shown = channelsFor(hello, EXERCISES[state.exercise].joints);
-  $("warning").hidden = !hello.warning;
+  // NOT VALIDATED once per screen (the hello's warning), never on every card
+  $("warning").hidden = !hello.warning || patient;
   $("warning").textContent = hello.warning ? `⚠ ${hello.warning}. Numbers are for guidance only.` : "";
+  $("guidance").textContent = hello.warning ? "Guidance from the camera, not a clinical measurement." : "";
   for (const ch of state.shown) {
     const card = document.createElement("article");
+    const name = labelOf(ch);
     card.className = "card";
     card.dataset.channel = ch.name;
+    card.dataset.side = name.side || "";
     card.dataset.testid = `card-${ch.name}`;
     const trust = trustOf(ch, hello);
-    card.innerHTML = `<h3><span class="label"></span> ${trust.text ? `<span class="badge ${trust.cls}"></span>` : ""}</h3>
+    const badge = trust.cls === "info" || (trust.text && !hello.warning) ? trust : null;
+    card.innerHTML = `<h3>${name.side ? `<span class="side"></span> ` : ""}<span class="label"></span>
+        ${badge ? `<span class="badge ${badge.cls}"></span>` : ""}</h3>
       <div class="qualifier muted"></div>
       <div class="value" data-testid="value-${ch.name}"><span class="num">—</span><span class="unit">°</span></div>
-      <div class="band" data-testid="band-${ch.name}"></div>`;
-    const [short, qualifier] = splitLabel(ch.label);
-    card.querySelector(".label").textContent = withSide({ ...ch, label: short });
-    card.querySelector(".qualifier").textContent = qualifier;
-    card.title = withSide(ch);
-    if (trust.text) card.querySelector(".badge").textContent = trust.text;
+      <div class="band" data-testid="band-${ch.name}"><span class="cue-word"></span> <span class="cue-band"></span></div>`;
+    if (name.side) card.querySelector(".side").textContent = name.side;
+    card.querySelector(".label").textContent = name.name;
+    card.querySelector(".qualifier").textContent = name.qualifier;
+    card.title = name.qualifier ? `${name.full} (${name.qualifier})` : name.full;
+    if (badge) card.querySelector(".badge").textContent = badge.text;
+    card.classList.toggle("has-target", Boolean(state.targets[jointOf(ch.name)]));
     cards.append(card);
   }
-  const bands = [...new Set(state.shown.map((c) => c.name.replace(/_(r|l)$/, "")))]
+  const bands = [...new Set(state.shown.map((c) => jointOf(c.name)))]
     .filter((j) => state.targets[j]).map((j) => ({ lo: state.targets[j][0], hi: state.targets[j][1] }));
-  chart = new LiveChart($("chart"), state.shown.map((c) => ({
-    label: withSide(c), side: sideOf(c.name) })), { bands });
+  if (!patient) {
+    chart = new LiveChart($("chart"), state.shown.map((c) => ({ label: labelOf(c).full, side: sideOf(c.name) })),
+      { bands, origin: state.t0 });
+  }
+  targetLine();
   if (!$("targets").hidden) fillTargetRows();
 }
 
-/** "Hip flexion (thigh to pelvis)" -> ["Hip flexion", "thigh to pelvis"]: the card shows the
- * qualifier on its own smaller line. */
-function splitLabel(label) {
-  const m = label.match(/^(.*?)\s*\((.*)\)\s*$/);
-  return m && !["right", "left"].includes(m[2].toLowerCase()) ? [m[1], m[2]] : [label, ""];
+/** The patient's target, in words: "Target: knee flexion 80–100°" (or what to do without one). */
+function targetLine() {
+  const el = $("target-line");
+  const joint = cueJoint();
+  if (!joint) {
+    el.textContent = "No target set: move as your clinician showed you.";
+    return;
+  }
+  const ch = state.shown.find((c) => jointOf(c.name) === joint);
+  const [lo, hi] = state.targets[joint];
+  const band = document.createElement("span");
+  band.className = "nowrap";
+  band.textContent = `${lo}–${hi}°`;
+  el.replaceChildren(`Target: ${ch ? labelOf(ch).name.toLowerCase() : joint} `, band);
 }
 
-/** The channel's label, with its side unless the label says it already. */
-function withSide(ch) {
-  const side = sideOf(ch.name);
-  return side && !ch.label.toLowerCase().includes(side) ? `${ch.label} (${side})` : ch.label;
+/** The joint the patient's single cue follows: the exercise's first joint with a target. */
+function cueJoint() {
+  return EXERCISES[state.exercise].joints.find((j) => state.targets[j] && state.shown.some((c) => jointOf(c.name) === j))
+    || null;
+}
+
+/** One cue for the patient from both sides of the cue joint: IN RANGE when a side is inside the
+ * band (a one-sided exercise moves one side), else the side nearest the band says which way. */
+function patientCue(f, person) {
+  const joint = cueJoint();
+  if (!joint) return { band: "", text: person ? "Keep going" : "—" };
+  if (!person) return { band: "", text: "—" };
+  const band = state.targets[joint];
+  const sides = state.shown.filter((c) => jointOf(c.name) === joint)
+    .map((c) => ({ v: f.angles[c.index], side: sideOf(c.name) })).filter((x) => Number.isFinite(x.v));
+  if (!sides.length) return { band: "", text: "—" };
+  const off = (v) => (v < band[0] ? band[0] - v : v > band[1] ? v - band[1] : 0);
+  const best = sides.reduce((a, b) => (off(b.v) < off(a.v) ? b : a));
+  const where = bandState(best.v, band);
+  return { band: where, text: BAND_WORDS[where] };
 }
 
 // -- frames ----------------------------------------------------------------------------------
@@ -163,12 +211,17 @@ function onHello(hello) {
   state.reconnects = stream ? stream.reconnects : 0;
   state.reps.base = null; // resync: counts restart from this stream's next frame
   state.reps.window = null;
+  state.t0 = null;
   layout();
   if (state.source === "server" || state.source.startsWith("stream:")) serverPreview(hello);
 }
 
 function onFrame(frame) {
   state.latest = frame;
+  if (state.t0 === null) {
+    state.t0 = frame.t;
+    if (chart) chart.origin = frame.t;
+  }
   if (state.reps.base === null) state.reps.base = frame.reps;
   const values = state.shown.map((c) => frame.angles[c.index]);
   if (chart) {
@@ -177,9 +230,9 @@ function onFrame(frame) {
   trackRepetitions(frame, values);
 }
 
-function trackRepetitions(frame, values) {
+function trackRepetitions(frame) {
   const r = state.reps;
-  const primary = state.shown.filter((c) => c.name.replace(/_(r|l)$/, "") === state.shown[0]?.name.replace(/_(r|l)$/, ""));
+  const primary = state.shown.filter((c) => jointOf(c.name) === jointOf(state.shown[0]?.name || ""));
   if (!r.window) r.window = primary.map(() => ({ min: Infinity, max: -Infinity }));
   primary.forEach((c, i) => {
     const v = frame.angles[c.index];
@@ -191,7 +244,7 @@ function trackRepetitions(frame, values) {
   const count = Math.max(0, frame.reps - r.base);
   if (count !== r.count) {
     if (count > r.count) {
-      r.lastRom = primary.map((c, i) => ({ label: c.label, side: sideOf(c.name), rom: r.window[i].max - r.window[i].min }));
+      r.lastRom = primary.map((c, i) => ({ label: labelOf(c).name, side: sideOf(c.name), rom: r.window[i].max - r.window[i].min }));
     }
     r.count = count;
     r.window = null;
@@ -203,8 +256,10 @@ function render() {
   const f = state.latest;
   const live = state.streamState === "live";
   const person = live && f && f.valid;
-  banner(live ? (f && !f.valid ? `No person in view${f.reason ? ` (${f.reason})` : ""}. Step into the camera's view.` : "")
-    : state.statusText, !live && !["connecting", "finished"].includes(state.streamState));
+  if (!state.cameraProblem) {
+    banner(live ? (f && !f.valid ? `No person in view${f.reason && !patient ? ` (${f.reason})` : ""}. Step into the camera's view.` : "")
+      : state.statusText, !live && !["connecting", "finished", "reconnecting", "stalled"].includes(state.streamState));
+  }
   if (!f || (f.seq === state.renderedSeq && live)) {
     if (!live) blankCards();
     return;
@@ -216,15 +271,18 @@ function render() {
     const v = person ? f.angles[ch.index] : NaN;
     card.querySelector(".num").textContent = fmt(v);
     card.classList.toggle("stale", !person);
-    const band = state.targets[ch.name.replace(/_(r|l)$/, "")];
+    const band = state.targets[jointOf(ch.name)];
     const where = person ? bandState(v, band) : null;
     card.dataset.band = where || "";
-    card.querySelector(".band").textContent = where
-      ? `${BAND_WORDS[where]} (${band[0]}–${band[1]}°)` : band ? `target ${band[0]}–${band[1]}°` : "";
+    card.querySelector(".cue-word").textContent = where ? BAND_SHORT[where] : band ? "—" : "";
+    card.querySelector(".cue-band").textContent = band ? `target ${band[0]}–${band[1]}°` : "";
   }
+  const cue = patientCue(f, person);
+  $("cue").textContent = cue.text;
+  $("cue").dataset.band = cue.band || "";
   $("reps").textContent = String(state.reps.count);
   $("rep-rom").textContent = state.reps.lastRom
-    ? `Last repetition: ${state.reps.lastRom.map((x) => `${x.side || x.label} ${fmt(x.rom)}°`).join(", ")} range of motion`
+    ? `Last repetition: ${state.reps.lastRom.map((x) => `${x.side || x.label} ${fmt(x.rom)}°`).join(", ")} (range of motion)`
     : "Last repetition: —";
   if (chart && chart.draw()) state.diag.chartPoints = chart.points;
   if (state.source === "server" || state.source.startsWith("stream:")) {
@@ -241,12 +299,15 @@ function blankCards() {
     card.classList.add("stale");
     card.dataset.band = "";
   }
+  $("cue").textContent = "—";
+  $("cue").dataset.band = "";
 }
 
+/** The one message line over the camera (it never moves the layout: it is drawn over the image). */
 function banner(text, bad) {
   const el = $("banner");
+  if (el.textContent !== text) el.textContent = text;
   el.hidden = !text;
-  el.textContent = text;
   el.classList.toggle("bad", Boolean(bad));
 }
 
@@ -279,10 +340,12 @@ function measure(f, person) {
   if (!(d.framesRendered % 10)) showDiag();
 }
 
+/** The diagnostics box: only with `diag=1` in the URL (never on a patient's screen). */
 function showDiag() {
   const d = state.diag;
   const el = $("diag");
-  if (params.get("diag") === "0") { el.hidden = true; return; }
+  el.hidden = patient || param("diag") !== "1";
+  if (el.hidden) return;
   const lines = [
     `path        ${d.path}`,
     `first angle ${d.loadToFirstAngleMs === null ? "—" : `${Math.round(d.loadToFirstAngleMs)} ms after load`}`,
@@ -296,6 +359,64 @@ function showDiag() {
   el.textContent = lines.join("\n");
 }
 
+// -- what a patient is told ------------------------------------------------------------------
+/** A patient's words for a socket's end (docs/protocol.md "Close codes and refusals"). */
+function patientMessage(code, reason) {
+  const r = (reason || "").toLowerCase();
+  if (reason === LINK_GONE) return reason;
+  if (r.includes("expired")) return "This link has expired. Ask your clinician for a new link.";
+  if (r.includes("invite was revoked")) {
+    return "Your clinician has withdrawn this link. Ask your clinician for a new link if you still need one.";
+  }
+  if (r.includes("taken over") || r.includes("another connection")) {
+    return "This link was opened on another device, which now carries on the session. "
+      + "Continue there, or reload this page to continue here.";
+  }
+  if (code === 1000 && r.includes("session finished")) return FINISHED;
+  if (code === 1000 && r.includes("clinician")) return "Your clinician has ended this session. Thank you — you can close this page.";
+  if (code === 1000) {
+    return `This session has ended${reason ? ` (${reason})` : ""}. Thank you — you can close this page. `
+      + "Ask your clinician for a new link to record again.";
+  }
+  return `The session cannot go on (${reason || "refused by the server"}). Reload the page; `
+    + "tell your clinician if it happens again.";
+}
+
+const FINISHED = "Session finished and saved. Thank you — you can close this page.";
+const LINK_GONE = "This link no longer works: it has expired, been withdrawn, or its session is over. "
+  + "Ask your clinician for a new link.";
+
+/** Words for a camera that could not be opened (getUserMedia's error names). */
+function cameraProblem(err) {
+  if (err.name === "NotAllowedError" || err.name === "SecurityError") {
+    return "The camera is blocked. Allow the camera in your browser's address bar (the camera icon), "
+      + "then reload this page.";
+  }
+  if (err.name === "NotFoundError" || err.name === "OverconstrainedError") {
+    return "No camera was found on this device. Connect a camera, then reload this page.";
+  }
+  if (err.name === "NotReadableError") {
+    return "The camera is in use by another program. Close that program, then reload this page.";
+  }
+  return `Your camera could not be opened (${err.message}). Allow the camera in your browser's address bar and reload the page.`;
+}
+
+/** For an invite's socket that never opened: whether the server answers while refusing the
+ * handshake (twice running), i.e. the link no longer works, rather than the network being down. */
+function invitationGone() {
+  let refusedInARow = 0;
+  return async () => {
+    try {
+      await fetch("/api/whoami", { cache: "no-store" }); // any answer: the server is reachable
+    } catch {
+      refusedInARow = 0;
+      return null;
+    }
+    refusedInARow += 1;
+    return refusedInARow >= 2 ? LINK_GONE : null;
+  };
+}
+
 // -- sources ---------------------------------------------------------------------------------
 function attach(s) {
   stream = s;
@@ -303,13 +424,15 @@ function attach(s) {
   s.addEventListener("frame", (e) => onFrame(e.detail.frame));
   s.addEventListener("status", (e) => {
     state.streamState = e.detail.state;
-    state.statusText = e.detail.text;
+    state.statusText = patient ? patientText(s, e.detail) : e.detail.text;
     const pill = $("status");
     pill.dataset.state = e.detail.state;
-    pill.textContent = { live: "Live", stalled: "Stalled", reconnecting: "Reconnecting", connecting: "Connecting",
-      refused: "Refused", ended: "Ended" }[e.detail.state] || e.detail.state;
+    pill.textContent = { live: "Live", stalled: patient ? "Waiting" : "Stalled", reconnecting: "Reconnecting",
+      connecting: "Connecting", refused: patient ? "Stopped" : "Refused", ended: "Ended" }[e.detail.state]
+      || e.detail.state;
     if (e.detail.state !== "live" && chart && state.latest) chart.gap(state.latest.t + 1e-3);
     if (s.refusal && sender) sender.stop(); // refused or over: nothing more to send (never retried)
+    if (s.refusal && patient) endPatient(state.statusText);
   });
   s.addEventListener("message", (e) => {
     const msg = e.detail.msg;
@@ -319,13 +442,33 @@ function attach(s) {
   s.start();
 }
 
+/** What a patient reads for a stream status (their words, not the protocol's). */
+function patientText(s, { state: st, text }) {
+  if (s.refusal) return patientMessage(s.refusal.code, s.refusal.reason || s.refusal.text);
+  if (st === "reconnecting") return "The connection was lost. Reconnecting… your session carries on when it is back.";
+  if (st === "stalled") return "Waiting for the connection…";
+  if (st === "connecting") return "Connecting…";
+  return text;
+}
+
+/** The patient's session is over or refused: the camera is released and Finish goes away. */
+function endPatient(text) {
+  if (sender) sender.stop();
+  if (pose) pose.close();
+  pose = null;
+  for (const track of $("video").srcObject?.getTracks() || []) track.stop();
+  $("finish").hidden = true;
+  state.statusText = text;
+}
+
 async function serverPreview(hello) {
   const img = $("preview");
   const note = $("camera-note");
   $("video").hidden = true;
   if (!hello.keypoints) {
     img.hidden = true;
-    note.textContent = "Camera image off: the server's preview is not enabled (--preview).";
+    note.textContent = "No camera image: the server does not share its camera's picture "
+      + "(an administrator can turn its preview on).";
     return;
   }
   if (!img.hidden && img.src) return;
@@ -355,13 +498,17 @@ async function startWebcam(kind) {
     await openWebcam(video);
   } catch (err) {
     $("camera-note").textContent = "";
-    banner(`Your camera could not be opened: ${err.message}. Allow camera access and reload the page.`, true);
+    state.cameraProblem = cameraProblem(err);
+    state.streamState = "refused";
+    $("status").textContent = "No camera";
+    $("status").dataset.state = "refused";
+    banner(state.cameraProblem, true);
     return;
   }
   if (kind === "webcam") {
     try {
       $("camera-note").textContent = "Loading the pose model on this device…";
-      pose = new BrowserPose({ modelComplexity: Number(params.get("model") ?? 1) });
+      pose = new BrowserPose({ modelComplexity: Number(param("model") ?? 1) });
       await pose.init();
     } catch (err) {
       pose = null;
@@ -379,7 +526,8 @@ async function startWebcam(kind) {
   else if (!$("camera-note").textContent.includes("cannot")) {
     $("camera-note").textContent = "Camera frames are sent to the server for analysis (not stored).";
   }
-  const s = new AngleStream({ url: () => api.wsUrl(path), onOpen: (ws) => { sender.ready = false; ws.send(sender.hello()); } });
+  const s = new AngleStream({ url: () => api.wsUrl(path), onOpen: (ws) => { sender.ready = false; ws.send(sender.hello()); },
+    whyRefused: patient ? invitationGone() : null });
   sender = kind === "webcam"
     ? new LandmarkSender(s, pose, video, { onResult: (r) => drawLocal(r, video) })
     : new JpegSender(s, video);
@@ -430,16 +578,27 @@ function inviteDialog() {
           text: "telerehabilitation session from home (patient link)" } });
       const inv = await api.post(`/api/sessions/${encodeURIComponent(session.id)}/invites`,
         { ttl_s: Number($("invite-ttl").value), scopes: ["ingest", "stream"] });
-      const q = new URLSearchParams({ session: session.id, invite: inv.token, exercise: state.exercise });
-      const t = formatTargets(state.targets);
-      if (t) q.set("targets", t);
-      $("invite-link").value = `${location.origin}/live?${q}`;
+      $("invite-link").value = patientLink(inv);
+      $("invite-warning").hidden = !inv.link_warning;
+      $("invite-warning").textContent = inv.link_warning ? `⚠ Warning: ${inv.link_warning}.` : "";
       $("invite-result").hidden = false;
       $("invite-link").select();
     } catch (err) {
       $("invite-error").textContent = `The link could not be made: ${err.detail || err.message}`;
     }
   };
+}
+
+/** The server's link (on --public-url; the invite in the fragment) with this page's exercise and
+ * bands added to the fragment, so the whole link's secret part never reaches a server log. */
+function patientLink(inv) {
+  const url = new URL(inv.link || `${location.origin}/live#${new URLSearchParams({ session: inv.session_id, invite: inv.token })}`);
+  const f = new URLSearchParams(url.hash.slice(1));
+  f.set("exercise", state.exercise);
+  const t = formatTargets(state.targets);
+  if (t) f.set("targets", t);
+  url.hash = f.toString();
+  return url.toString();
 }
 
 /** A patient ends their session: the page says so on the socket (`{"type": "finish"}`, sent before
@@ -450,13 +609,14 @@ function finish() {
   stopAll();
   $("finish").hidden = true;
   state.streamState = "finished";
-  state.statusText = "Session finished and saved. Thank you — you can close this page.";
+  state.statusText = FINISHED;
   $("status").textContent = "Finished";
   $("status").dataset.state = "ended";
 }
 
 async function start() {
   stopAll();
+  state.cameraProblem = null;
   const src = state.source;
   if (src === "webcam" || src === "jpeg") await startWebcam(src);
   else if (src.startsWith("stream:")) startServer(`/ws/streams/${encodeURIComponent(src.slice(7))}`);
@@ -469,7 +629,14 @@ async function main() {
   const sel = $("source");
   if (state.source.startsWith("stream:")) sel.add(new Option(`Stream ${state.source.slice(7)}`, state.source));
   sel.value = state.source;
-  if (invite) sel.disabled = true; // a patient's link: their own webcam only
+  if (patient) {
+    sel.disabled = true; // a patient's link: their own webcam only
+    document.body.classList.add("patient");
+    const ex = EXERCISES[state.exercise];
+    $("p-title").textContent = ex.label;
+    $("instruction").textContent = `${ex.instruction} Stop if it hurts.`;
+    document.title = `${ex.label} · your exercise`;
+  }
   sel.onchange = () => { state.source = sel.value; updateUrl(); start(); };
   $("reset-reps").onclick = () => {
     state.reps.base = state.latest ? state.latest.reps : null;
@@ -477,12 +644,12 @@ async function main() {
     state.reps.lastRom = null;
     state.renderedSeq = null;
   };
-  if (invite) {
+  if (patient) {
     $("finish").hidden = false;
     $("finish").onclick = finish;
   }
   updateUrl();
-  if (!invite) {
+  if (!patient) {
     const who = await signIn(api, $("key-dialog"));
     state.role = who.role; // a clinician's own webcam is a preview (never recorded)
     if (who.role === "clinician" || who.role === "admin") inviteDialog();

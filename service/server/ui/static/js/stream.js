@@ -8,7 +8,10 @@
 //   "status" {state, text}  state: "connecting" | "live" | "stalled" | "reconnecting" | "ended"
 //                      | "refused"; text says it in words for the screen.
 // `url` is an async function giving a fresh ws:// URL each time (tickets are single use);
-// `onOpen(ws)` may send a client hello (ingest / camera sockets).
+// `onOpen(ws)` may send a client hello (ingest / camera sockets). A refused handshake reaches a
+// browser as a bare 1006, the same as a lost network: `whyRefused()` (optional, async) is asked
+// after a socket that never opened closed; a text it returns means "refused, not lost" (e.g. an
+// invite that no longer works while the server answers) and is shown once, never retried.
 //
 // Reconnection follows docs/protocol.md "Close codes and refusals": only 1001 (the stream ended:
 // it may come back), 1006 and other network losses, 1011 (a server fault, after a pause) and 1013
@@ -91,10 +94,11 @@ export class AngleStream extends EventTarget {
   /**
    * @param {{url: () => Promise<string>, onOpen?: (ws: WebSocket) => void, stallMs?: number}} opts
    */
-  constructor({ url, onOpen = null, stallMs = 1500 }) {
+  constructor({ url, onOpen = null, stallMs = 1500, whyRefused = null }) {
     super();
     this.url = url;
     this.onOpen = onOpen;
+    this.whyRefused = whyRefused;
     this.stallMs = stallMs;
     this.ws = null;
     this.hello = null;
@@ -171,16 +175,24 @@ export class AngleStream extends EventTarget {
     const ws = new WebSocket(url);
     ws.binaryType = "arraybuffer";
     this.ws = ws;
+    let opened = false;
     ws.onopen = () => {
+      opened = true;
       this.lastFrameAt = performance.now();
       if (this.onOpen) this.onOpen(ws);
     };
     ws.onmessage = (ev) => this._message(ev.data);
-    ws.onclose = (ev) => {
+    ws.onclose = async (ev) => {
       if (this.ws !== ws) return;
       this.ws = null;
       this.hello = null;
       if (this.stopped) return;
+      if (!opened && ev.code === 1006 && this.whyRefused) {
+        let why = null;
+        try { why = await this.whyRefused(); } catch { why = null; }
+        if (this.stopped) return;
+        if (why) return this._halt(1006, why, "refused", why);
+      }
       const next = onClosed(ev.code, ev.reason || this._refusedWith, this._ended);
       if (!next.retry) return this._halt(ev.code, ev.reason || this._refusedWith || this._ended, next.state, next.text);
       this._status(next.state, next.text);
