@@ -23,6 +23,7 @@ from service.server.protocol import EncodedFrame, Format
 __all__ = ["Broadcaster", "ClientStats", "Send", "Subscriber", "websocket_send"]
 
 CLOSE_TRY_AGAIN = 1013
+RECANCEL_S = 0.05  # ``Broadcaster.cancel``: a task that ran on after cancel() is cancelled again after this
 Send = Callable[[bytes | str], Awaitable[None]]
 
 
@@ -137,8 +138,9 @@ class Broadcaster:
                     sub.hello = None
                 else:
                     message = sub.queue.popleft()
-                try:
-                    await asyncio.wait_for(send(message), timeout=self.max_block_s)
+                try:  # asyncio.timeout, not wait_for: no task per send (3.11's wait_for makes one)
+                    async with asyncio.timeout(self.max_block_s):
+                        await send(message)
                 except TimeoutError:
                     sub.closed_reason = f"client did not read for {self.max_block_s:g} s"
                     self.closed_slow += 1
@@ -154,6 +156,18 @@ class Broadcaster:
 
     @staticmethod
     async def cancel(task: asyncio.Task[Any]) -> None:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await task
+        """Cancel ``task`` and return once it has ended, cancelling again while it runs on.
+
+        One ``cancel()`` is not enough on Python 3.11: ``asyncio.wait_for`` (every send of
+        ``send_loop`` goes through one) returns the result of an awaitable that completed just
+        as the cancellation landed and drops the cancellation (CPython gh-86296, fixed in 3.12),
+        so ``await task`` could wait for ever on a sender that went back to waiting for frames.
+        As ``service.server.streams._stop``: loop until the task is done. The task's own error is
+        retrieved and dropped; a cancellation of the caller is not swallowed.
+        """
+        while not task.done():
+            task.cancel()
+            await asyncio.wait({task}, timeout=RECANCEL_S)  # returns as soon as the task is done
+        if not task.cancelled():
+            with contextlib.suppress(Exception):
+                task.exception()  # retrieved: not logged as never retrieved

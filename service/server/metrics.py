@@ -4,7 +4,9 @@
 have no labels, each stream's samples carry ``stream="<id>"`` (the service's own ``live`` and
 every ingest or camera stream), and the timing gauges a ``quantile`` label. ``create_app``
 registers one collector per app in its own ``CollectorRegistry`` (``app.state.metrics``), never
-in the process-global one, so two apps in one process do not collide.
+in the process-global one, so two apps in one process do not collide. ``IngestCollector`` adds the
+ingest hub's (``app.state.ingest``) degradation figures: frames skipped per stream (latest wins),
+streams refused for want of headroom, the event-loop lag and CPU busy fraction admission reads.
 """
 
 from __future__ import annotations
@@ -17,9 +19,10 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metri
 from prometheus_client.exposition import CONTENT_TYPE_PLAIN_0_0_4, generate_latest
 from prometheus_client.registry import Collector, CollectorRegistry
 
+from service.server.ingest.link import IngestHub
 from service.server.runtime import Runtime
 
-__all__ = ["RuntimeCollector", "metrics_registry", "router"]
+__all__ = ["IngestCollector", "RuntimeCollector", "metrics_registry", "router"]
 
 router = APIRouter(tags=["service"])
 _P = "jointangles_"
@@ -74,6 +77,35 @@ class RuntimeCollector(Collector):
         yield from (frames, missed, processing, clients, drops, depth, slow)
 
 
+class IngestCollector(Collector):
+    """The ingest hub's skipped frames, refusals and headroom (see module docstring)."""
+
+    def __init__(self, hub: IngestHub) -> None:
+        self.hub = hub
+
+    def collect(self) -> Iterator[Metric]:
+        hub = self.hub
+        skipped = CounterMetricFamily(_P + "ingest_frames_skipped", "Ingest frames replaced by a newer one "
+                                      "before they were processed (latest wins).", labels=["stream"])
+        for sid, link in list(hub.links.items()):
+            if link.slot is not None:
+                skipped.add_metric([sid], link.slot.skipped)
+        yield skipped
+        yield CounterMetricFamily(_P + "ingest_frames_skipped_closed", "Frames skipped on ingest connections "
+                                  "that have closed.", value=hub.skipped_closed)
+        yield CounterMetricFamily(_P + "ingest_refused_at_capacity", "Ingest streams refused with 1013 for "
+                                  "want of headroom (loop lag or CPU).", value=hub.headroom.refused)
+        yield CounterMetricFamily(_P + "ingest_frames_processed", "Ingest frames processed by the pump.",
+                                  value=hub.pump.frames)
+        yield CounterMetricFamily(_P + "ingest_batches", "Batches the ingest pump processed.",
+                                  value=hub.pump.batches)
+        yield GaugeMetricFamily(_P + "ingest_loop_lag_ms", "Largest event-loop lag over the last window "
+                                "(ms).", value=hub.headroom.lag_ms())
+        busy = hub.headroom.busy()
+        yield GaugeMetricFamily(_P + "ingest_busy", "Process CPU seconds per second over the last window.",
+                                value=float("nan") if busy is None else busy)
+
+
 def metrics_registry(runtime: Runtime) -> CollectorRegistry:
     """A registry of its own holding ``runtime``'s collector."""
     registry = CollectorRegistry(auto_describe=False)
@@ -86,4 +118,10 @@ def metrics_registry(runtime: Runtime) -> CollectorRegistry:
 def metrics(request: Request) -> Response:
     """Prometheus text format (version 0.0.4)."""
     registry: CollectorRegistry = request.app.state.metrics
-    return Response(generate_latest(registry), media_type=CONTENT_TYPE_PLAIN_0_0_4)
+    text = generate_latest(registry)
+    hub: IngestHub | None = getattr(request.app.state, "ingest", None)
+    if hub is not None:  # the hub is built after the registry (create_app): collected per scrape
+        ingest = CollectorRegistry(auto_describe=False)
+        ingest.register(IngestCollector(hub))
+        text += generate_latest(ingest)
+    return Response(text, media_type=CONTENT_TYPE_PLAIN_0_0_4)

@@ -126,7 +126,7 @@ def _rotations_match_offline(addr: str, app: FastAPI, ws: ClientConnection, read
         np.testing.assert_allclose(np.stack([f["angles"] for f in frames]), offline.angles, atol=1e-3,
                                    equal_nan=True)
         # the ingest socket gets acks (the latest counters), not angle frames
-        final = {"type": "ack", "frames": REC.n_frames, "rejected": 0, "repaired": 0}
+        final = {"type": "ack", "frames": REC.n_frames, "rejected": 0, "repaired": 0, "skipped": 0}
         assert wait_for(lambda: next_text(ws, "ack") == final)
         ws.close()
         assert next_text(viewer, "end")["stream"] == "squat"  # viewers are told,
@@ -321,7 +321,8 @@ def _landmarks(ws: ClientConnection, ready: dict[str, Any], image: Any) -> None:
     for message, reason in bad:
         ws.send(message)
         assert reason in next_text(ws, "error")["reason"]
-    ws.send(landmark_frame(t + 1, neutral, image=image(neutral)))
+    # the rig's refusal comes after the checks: that frame's t counts (the next is 1 ms later)
+    ws.send(landmark_frame(t + 1.5, neutral, image=image(neutral)))
     assert next_frame(ws)["valid"]
     ws.send(msgpack.packb({"t": t + 2, "world": None}))  # the browser found nobody
     assert not next_frame(ws)["valid"]
@@ -427,8 +428,9 @@ def test_a_patient_invite_records_its_own_session_from_landmarks(tmp_path: Path)
         with running(app) as addr:
             with open_ingest(addr, hello, path=f"/ws/ingest?invite={token}") as (ws, ready):
                 assert ready["type"] == "ready"
-                for k in range(90):
+                for k in range(90):  # paced, as a browser sends: a burst would be skipped to its newest
                     ws.send(landmark_frame(k / 30, figure))
+                    time.sleep(1 / 60)
                 next_frame(ws)
                 assert wait_for(lambda: store.get_session(session.id).n_frames >= 60, timeout=10)
                 ws.send(json.dumps({"type": "finish"}))  # "Finish": a bare close waits to resume

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import msgpack
@@ -28,7 +29,8 @@ from core.rig.landmark_rig import LANDMARKS, SEGMENTS, rig_confidence, rig_rotat
 from core.rotations import inspect_rotations, orthonormalize
 from service.frames import RotationFrame, StreamInfo
 
-__all__ = ["MAX_TIME_S", "MIN_STEP_S", "FrameError", "LandmarkDecoder", "RotationDecoder", "is_number",
+__all__ = ["MAX_TIME_S", "MIN_STEP_S", "FrameError", "LandmarkDecoder", "LandmarkInput", "RotationDecoder",
+           "is_number",
            "read_floats", "read_time", "unpack_map"]
 
 Float = NDArray[np.float64]
@@ -168,6 +170,24 @@ class RotationDecoder:
                          f"float32, or null, got {_shown(value)}")
 
 
+@dataclass(frozen=True, slots=True)
+class LandmarkInput:
+    """A checked landmark frame, before the rig or the fit: ``world [33, 3]`` metres, ``visibility
+    [33]`` in 0..1 or None, ``keypoints [33, 3]`` (x px, y px, visibility) or None, ``t`` seconds."""
+
+    info: StreamInfo
+    t: float
+    world: Float
+    visibility: Float | None
+    keypoints: Float | None
+
+    def frame(self, R: Float) -> RotationFrame:
+        """The rig's frame from its rotations ``R [12, 3, 3]`` (``rig_rotations(self.world)``)."""
+        confidence = None if self.visibility is None else rig_confidence(self.visibility)
+        return RotationFrame(info=self.info, t=self.t, R=R, root=None, keypoints=self.keypoints,
+                             confidence=confidence)
+
+
 class LandmarkDecoder:
     """Validates ``landmarks`` frames and turns them into segment rotations as the server's camera
     does: by the body-model fit (``fit=True``: ``core.bodyfit``, needs ``info.image_size``) or the
@@ -195,6 +215,23 @@ class LandmarkDecoder:
         self.fitter: BodyFitter | None = BodyFitter() if fit else None
 
     def decode(self, message: bytes | str) -> RotationFrame:
+        """``check`` and then the rig or the fit: one frame's rotations (``FrameError`` if refused)."""
+        checked = self.check(message)
+        if isinstance(checked, RotationFrame):
+            return checked
+        if self.fitter is not None:
+            return self.fit(checked)
+        R = rig_rotations(checked.world)
+        bad = np.flatnonzero(~np.isfinite(R).all(axis=(1, 2)))
+        if len(bad):
+            raise FrameError(degenerate_reason(bad))
+        return checked.frame(R)
+
+    def check(self, message: bytes | str) -> RotationFrame | LandmarkInput:
+        """The protocol's checks of one message: a frame with no person (a missing
+        ``RotationFrame``), or the landmarks for the rig (``rig_rotations``, ``LandmarkInput.frame``)
+        or the fit (``fit``); ``FrameError`` if refused. The frame's ``t`` is taken (the next must
+        be 1 ms later) even if the rig then finds the landmarks degenerate."""
         doc = unpack_map(message, ("t", "world"))
         t = read_time(doc["t"], self.last_t)
         if doc["world"] is None:
@@ -220,21 +257,12 @@ class LandmarkDecoder:
                                      _IMAGE_RANGE).reshape(self.N, 3)
             keypoints = normalised * self._scale
         if self.fitter is not None:
-            return self._fitted(t, world, visibility, keypoints)
-        confidence = None if visibility is None else rig_confidence(visibility)
-        R = rig_rotations(world)
-        bad = np.flatnonzero(~np.isfinite(R).all(axis=(1, 2)))
-        if len(bad):
-            names = [SEGMENTS[int(i)] for i in bad]
-            raise FrameError(f"world: degenerate landmarks (coincident points) for segment(s) {names}")
+            visibility = self._fit_visibility(visibility, keypoints)
         self.last_t = t
-        return RotationFrame(info=self.info, t=t, R=R, root=None, keypoints=keypoints,
-                             confidence=confidence)
+        return LandmarkInput(info=self.info, t=t, world=world, visibility=visibility, keypoints=keypoints)
 
-    def _fitted(self, t: float, world: Float, visibility: Float | None, keypoints: Float | None
-                ) -> RotationFrame:
-        """The fit's frame at ``t`` (``keypoints``: the image landmarks in pixels, visibility)."""
-        assert self.fitter is not None and self.info.image_size is not None
+    def _fit_visibility(self, visibility: Float | None, keypoints: Float | None) -> Float:
+        """The fit's visibility: ``visibility``, else the image's third column (checked)."""
         if keypoints is None:
             raise FrameError(f"image: required with world in this stream: the body-model fit (the hello gave "
                              f"image_size) needs MediaPipe's image landmarks, a bin of {self.N} * 3 float32 "
@@ -244,14 +272,27 @@ class LandmarkDecoder:
             if not ((visibility >= 0.0) & (visibility <= 1.0)).all():
                 raise FrameError("image: expected its third column (visibility, used as no visibility was "
                                  "sent) in 0..1")
-        obs = observation(keypoints[:, :2], world, visibility, self.info.image_size)
+        return visibility
+
+    def fit(self, checked: LandmarkInput) -> RotationFrame:
+        """The body-model fit's frame of a checked frame (about 2 ms; a missing frame with the
+        fit's reason when it cannot use it)."""
+        assert self.fitter is not None and self.info.image_size is not None
+        assert checked.keypoints is not None and checked.visibility is not None
+        t, keypoints, visibility = checked.t, checked.keypoints, checked.visibility
+        obs = observation(keypoints[:, :2], checked.world, visibility, self.info.image_size)
         try:
             fit = self.fitter.fit(t, obs)
         except np.linalg.LinAlgError:  # a singular step: a failed fit, not a server fault
             self.fitter.reset()
             fit = BodyFitter.missing(t, "the fit failed (a singular step)")
-        self.last_t = t
         if not fit.valid:
             return RotationFrame.missing(self.info, t, fit.reason)
         return RotationFrame(info=self.info, t=t, R=fit.R, root=fit.root, keypoints=keypoints,
                              confidence=rig_confidence(visibility))
+
+
+def degenerate_reason(segments: NDArray[np.intp]) -> str:
+    """Why the rig refused landmarks that leave ``segments`` (row numbers) undefined."""
+    names = [SEGMENTS[int(i)] for i in segments]
+    return f"world: degenerate landmarks (coincident points) for segment(s) {names}"

@@ -14,9 +14,13 @@
   fit when the hello gives ``image_size`` (one ``BodyFitter`` per connection), as the server's own
   camera does, else through the landmark rig (the ``ready`` says which and why: ``method``,
   ``method_reason``); the angle frames come back on the same socket (it is a subscriber of its
-  own stream). Frames are decoded (and fitted, about 2 ms) on the event loop, one at a time.
-  Both kinds get an ``ack`` with counters at most once per ``ack_interval_s`` when something
-  changed (``link.run_link``).
+  own stream). Frames are checked here, each in order (``LandmarkDecoder.check``), and
+  processed latest-wins by the hub's ``pump.FramePump`` (the rig batched across streams, the fit,
+  extraction, publishing): a frame replaced by a newer one before it was processed is skipped and
+  counted. Both kinds get an ``ack`` with counters (``skipped`` among them) at most once per
+  ``ack_interval_s`` when something changed (``link.run_link``).
+- A new connection is admitted only while the replica has headroom (``IngestHub.admission``,
+  ``headroom.Headroom``), else refused with an ``error`` and 1013 "ingest is at capacity: ...".
 - An invite's connection may send ``{"type": "finish"}`` (text, the patient's "Finish" button):
   its session is stopped and summarised and the connection closed with 1000. Without it, a closed
   connection leaves the session waiting for the same invite to reconnect (``link`` module).
@@ -28,7 +32,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import time
 
 from fastapi import APIRouter, WebSocket
 
@@ -50,6 +53,7 @@ from service.server.ingest.link import (
     run_link,
     stream_extractor,
 )
+from service.server.ingest.pump import Slot
 from service.server.live import LiveStream
 from service.server.sessions.recording import request_finish
 
@@ -73,9 +77,9 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
     cfg, rt = hub.config, hub.runtime
     await websocket.accept()
     try:
-        if hub.ingest_count() >= cfg.max_ingest_streams:
-            raise HelloError(f"ingest streams are at capacity ({cfg.max_ingest_streams}); try again later",
-                             CLOSE_TRY_AGAIN)
+        refused = hub.admission()
+        if refused is not None:
+            raise HelloError(refused, CLOSE_TRY_AGAIN)
         text = await receive_hello(websocket, cfg, cfg.max_message_bytes)
         if text is None:
             return
@@ -91,6 +95,14 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
         else RotationDecoder(setup.info))
     # landmark clients get their own angle frames back: they subscribe to their stream
     sub = stream.broadcaster.subscribe("msgpack") if setup.kind == "landmarks" else Subscriber("msgpack", 16)
+
+    def reject_late(seq: int, reason: str) -> None:  # the rig refused a frame that passed its checks
+        link.accepted -= 1
+        reject(link, sub, seq, reason)
+
+    fit = decoder.fit if isinstance(decoder, LandmarkDecoder) and decoder.fitter is not None else None
+    link.slot = hub.pump.open(Slot(stream=stream, fit=fit, reject=reject_late,
+                                   processed=link.handle_s.append))
     hub.register(link, stream)
     log.info("ingest %s (%s%s, table %s) opened by %s", stream_id, setup.kind,
              f" by the {setup.method}" if setup.method else "", setup.table.id, access.actor)
@@ -108,9 +120,9 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
                 refused = "finish: nothing is recorded on this connection (an invite's, from its 1st frame)"
                 await delivered(sub, reject(link, sub, seq, refused))
                 continue
-            start = time.perf_counter()
             try:
-                stream.process(decoder.decode(message))
+                checked = (decoder.check(message) if isinstance(decoder, LandmarkDecoder)
+                           else decoder.decode(message))
             except FrameError as exc:
                 await delivered(sub, reject(link, sub, seq, str(exc)))
                 continue
@@ -120,7 +132,8 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
                 continue
             link.accepted += 1
             link.repaired = decoder.repaired
-            link.handle_s.append(time.perf_counter() - start)
+            assert link.slot is not None
+            hub.pump.offer(link.slot, seq, checked)  # latest wins: a frame still waiting is skipped
             # messages already buffered are received without suspending: let the senders (ours
             # and every other connection's) run between frames of a client that sends a backlog
             await asyncio.sleep(0)

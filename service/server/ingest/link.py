@@ -46,7 +46,9 @@ from service.frames import StreamInfo
 from service.server.access import Access, websocket_access
 from service.server.broadcast import CLOSE_TRY_AGAIN, Broadcaster, Subscriber, websocket_send
 from service.server.grants import INGEST
+from service.server.ingest.headroom import Headroom, HeadroomConfig
 from service.server.ingest.hello import HelloError
+from service.server.ingest.pump import FramePump, Slot
 from service.server.live import LiveStream, StreamExtractor
 from service.server.protocol import PROTOCOL_VERSION, hello_message
 from service.server.runtime import LIVE_STREAM, Runtime
@@ -71,14 +73,18 @@ class IngestConfig:
     """Limits of the ingest and camera endpoints (the service's settings may fill them).
 
     ``max_message_bytes`` applies to every ingest message, hello included; ``max_camera_bytes``
-    to every camera message. uvicorn's own ``ws_max_size`` must be at least the larger of the
+    to every camera message. ``max_ingest_streams`` is a hard cap; below it a new ingest stream is
+    admitted while the replica has headroom (``headroom``: ``ingest.headroom``), the first
+    ``min_ingest_streams`` always. uvicorn's own ``ws_max_size`` must be at least the larger of the
     two (``ws_max_size`` below): uvicorn closes a bigger message itself, with 1009, before the
     application sees it.
     """
 
     max_message_bytes: int = 64 * 1024
     max_camera_bytes: int = 1024 * 1024
-    max_ingest_streams: int = 64
+    max_ingest_streams: int = 512
+    min_ingest_streams: int = 8
+    headroom: HeadroomConfig = field(default_factory=HeadroomConfig)
     max_segments: int = 256
     ack_interval_s: float = 1.0
     hello_timeout_s: float = 10.0
@@ -86,8 +92,9 @@ class IngestConfig:
     def __post_init__(self) -> None:
         if self.max_message_bytes < 1024 or self.max_camera_bytes < 1024:
             raise ValueError("IngestConfig: message limits must be at least 1024 bytes")
-        if self.max_ingest_streams < 0 or self.max_segments < 1:
-            raise ValueError("IngestConfig: max_ingest_streams >= 0 and max_segments >= 1 expected")
+        if self.max_ingest_streams < 0 or self.min_ingest_streams < 0 or self.max_segments < 1:
+            raise ValueError("IngestConfig: max_ingest_streams, min_ingest_streams >= 0 and "
+                             "max_segments >= 1 expected")
         if not (self.ack_interval_s > 0 and self.hello_timeout_s > 0):
             raise ValueError("IngestConfig: ack_interval_s and hello_timeout_s must be > 0")
 
@@ -118,6 +125,7 @@ class Link:
     last_error: str = ""
     taken_over: bool = False  # another connection with the same invite replaced this one
     close: Callable[[int, str], None] | None = None  # set by ``run_link``: end the connection
+    slot: Slot | None = None  # ingest: its place in the hub's ``FramePump`` (skipped frames)
     handle_s: deque[float] = field(default_factory=lambda: deque(maxlen=600))  # server time per frame
     estimate_s: deque[float] = field(default_factory=lambda: deque(maxlen=60))  # camera only
 
@@ -125,6 +133,7 @@ class Link:
         doc: dict[str, Any] = {"type": "ack", "frames": self.accepted, "rejected": self.rejected}
         if self.kind != "camera":
             doc["repaired"] = self.repaired
+            doc["skipped"] = 0 if self.slot is None else self.slot.skipped
         else:
             doc |= {"processed": self.processed, "dropped": self.dropped,
                     "estimate_ms": None if not self.estimate_s else
@@ -140,6 +149,9 @@ class IngestHub:
         self.config = config or IngestConfig()
         self.links: dict[str, Link] = {}  # stream id -> connection
         self.camera_active = 0  # camera slots taken (held until the estimator is closed)
+        self.pump = FramePump()  # latest-wins, batched processing of the ingest streams' frames
+        self.headroom = Headroom(self.config.headroom)
+        self.skipped_closed = 0  # frames skipped on ingest connections that have closed
         self._ids = itertools.count(1)
         # hooks for the app: a patient's invite records its own session on the new stream
         self.on_register: Callable[[Link, LiveStream], None] | None = None
@@ -156,6 +168,19 @@ class IngestHub:
 
     def ingest_count(self) -> int:
         return sum(1 for link in self.links.values() if link.kind != "camera")
+
+    def admission(self) -> str | None:
+        """Why a new ingest stream is refused now (1013, "at capacity"), or None to admit it: the
+        hard cap, then, beyond ``min_ingest_streams``, the replica's measured headroom."""
+        cfg, count = self.config, self.ingest_count()
+        self.headroom.config = cfg.headroom  # the config may have been replaced since
+        self.headroom.start()
+        if count >= cfg.max_ingest_streams:
+            return f"ingest streams are at capacity ({cfg.max_ingest_streams}); try again later"
+        if count < cfg.min_ingest_streams:
+            self.headroom.verdict(count)  # counted for the projection, never refused
+            return None
+        return self.headroom.verdict(count)
 
     def claim(self, name: str | None, prefix: str) -> str:
         """A free stream id: ``name`` when it is free (HelloError 1013 when not), else prefix-n."""
@@ -191,6 +216,9 @@ class IngestHub:
             del self.runtime.streams[link.stream_id]
         if self.links.get(link.stream_id) is link:
             del self.links[link.stream_id]
+        if link.slot is not None:
+            self.pump.close(link.slot)
+            self.skipped_closed += link.slot.skipped
         if self.on_unregister is not None:
             self.on_unregister(link, stream)
         reason = f"the {_endpoint(link)} connection closed"

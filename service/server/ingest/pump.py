@@ -1,0 +1,176 @@
+"""Processing of the ingest streams' frames that degrades to latest-wins, in batches (``FramePump``).
+
+A connection's receive loop checks every message in order (``decoders``: every refused frame is
+answered) and hands the checked frame to ``FramePump.offer``. The pump keeps a short queue per
+stream (``Slot``, at most ``QUEUE`` frames): a frame that has waited longer than ``MAX_AGE_S``
+while a newer one of its stream waits, or that is pushed out of a full queue, is skipped and
+counted (``Slot.skipped``). A client sending in real time, or a short burst, has every frame
+processed; under overload each stream's newest frame is, so a patient's feedback stays fresh and
+nothing queues without bound.
+
+One task (per ``IngestHub``) processes what is waiting: the landmark rig of every waiting rig
+frame of every stream in one vectorised call (``core.rig.landmark_rig.rig_rotations`` on
+``[n, 33, 3]``), then, stream by stream and in order, the body-model fit where the stream uses
+it, extraction, encoding and publishing (``LiveStream.process``, which also feeds a session's
+recorder: a recording lacks the skipped frames, and their times show the gap). It yields to the
+event loop every ``YIELD_S`` of work, so the senders and receivers of every connection keep
+running, and starts a round at most every ``BATCH_S``: a frame that arrives sooner after the last
+round waits for the rest of that time (at most 4 ms) so that a busy server rigs many frames in
+one call (the rig costs about 0.5 ms for one frame and 0.015 ms a frame for 100).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.rig.landmark_rig import rig_rotations
+from service.frames import RotationFrame
+from service.server.ingest.decoders import FrameError, LandmarkInput, degenerate_reason
+from service.server.live import LiveStream
+
+__all__ = ["BATCH_S", "MAX_AGE_S", "QUEUE", "YIELD_S", "FramePump", "Slot"]
+
+log = logging.getLogger("jointangles.ingest")
+
+YIELD_S = 0.002  # the pump yields to the event loop after this much work
+BATCH_S = 0.004  # a batch starts at least this long after the previous one started (frames gather)
+QUEUE = 8  # frames waiting per stream at most (a full queue drops its oldest)
+MAX_AGE_S = 0.1  # a frame that waited longer is skipped when a newer one of its stream waits
+Pending = RotationFrame | LandmarkInput
+
+
+@dataclass(slots=True, eq=False)
+class Slot:
+    """One stream's place in the pump: the frames waiting as ``(seq, offered at, frame)`` (``seq``:
+    the client's message number), what became of the others.
+
+    ``reject(seq, reason)`` answers a frame that fails after its checks (degenerate landmarks for
+    the rig); ``processed`` is called with each frame's processing time (seconds).
+    """
+
+    stream: LiveStream
+    fit: Callable[[LandmarkInput], RotationFrame] | None
+    reject: Callable[[int, str], None]
+    processed: Callable[[float], None]
+    waiting: deque[tuple[int, float, Pending]] = field(default_factory=deque)
+    skipped: int = 0
+    closed: bool = False
+
+    def fresh(self, now: float) -> list[tuple[int, Pending]]:
+        """Take the frames to process now: the newest, and those before it that are not stale."""
+        waiting, self.waiting = self.waiting, deque()
+        if not waiting:
+            return []
+        *older, (seq, _, newest) = waiting
+        out = [(s, frame) for s, at, frame in older if now - at <= MAX_AGE_S]
+        self.skipped += len(older) - len(out)
+        return [*out, (seq, newest)]
+
+
+class FramePump:
+    """One slot per stream and the task that processes them (see module docstring)."""
+
+    def __init__(self) -> None:
+        self._ready: dict[Slot, None] = {}  # slots with a frame waiting, in arrival order
+        self._wakeup: asyncio.Event | None = None
+        self._task: asyncio.Task[None] | None = None
+        self.batches = 0
+        self.frames = 0
+
+    def open(self, slot: Slot) -> Slot:
+        """Start the task if it is not running (on the running loop); returns ``slot``."""
+        if self._task is None or self._task.done():
+            self._wakeup = asyncio.Event()
+            self._task = asyncio.get_running_loop().create_task(self._run(), name="ingest pump")
+        return slot
+
+    def close(self, slot: Slot) -> None:
+        """The connection ended: frames still waiting are dropped (not counted as skipped)."""
+        slot.closed = True
+        slot.waiting.clear()
+        self._ready.pop(slot, None)
+
+    def offer(self, slot: Slot, seq: int, frame: Pending) -> None:
+        """``frame`` (message ``seq``) is the stream's newest; a full queue drops its oldest."""
+        if slot.closed:
+            return
+        if len(slot.waiting) >= QUEUE:
+            slot.waiting.popleft()
+            slot.skipped += 1
+        slot.waiting.append((seq, time.monotonic(), frame))
+        self._ready[slot] = None
+        assert self._wakeup is not None, "FramePump.open first"
+        self._wakeup.set()
+
+    async def _run(self) -> None:
+        assert self._wakeup is not None
+        wakeup = self._wakeup
+        loop = asyncio.get_running_loop()
+        last = -math.inf
+        while True:
+            await wakeup.wait()
+            wait = last + BATCH_S - loop.time()
+            if wait > 0:  # a busy server: let the other streams' frames join this batch
+                await asyncio.sleep(wait)
+            last = loop.time()
+            wakeup.clear()
+            batch = list(self._ready)
+            self._ready.clear()
+            now = time.monotonic()
+            taken = [(slot, seq, frame) for slot in batch for seq, frame in slot.fresh(now)]
+            if taken:
+                self.batches += 1
+                await self._process(taken)
+
+    async def _process(self, taken: list[tuple[Slot, int, Pending]]) -> None:
+        rig_at = [i for i, (slot, _, frame) in enumerate(taken)
+                  if slot.fit is None and isinstance(frame, LandmarkInput)]
+        rigged = dict(zip(rig_at, _rig([taken[i][2] for i in rig_at]), strict=True))  # type: ignore[misc]
+        started = time.perf_counter()
+        for i, (slot, seq, frame) in enumerate(taken):
+            if slot.closed:
+                continue
+            t0 = time.perf_counter()
+            try:
+                if isinstance(frame, LandmarkInput):
+                    done = slot.fit(frame) if slot.fit is not None else rigged[i]
+                    if isinstance(done, str):
+                        raise FrameError(done)
+                    frame = done
+                slot.stream.process(frame)
+            except FrameError as exc:
+                slot.reject(seq, str(exc))
+                continue
+            except Exception:  # a bug, not the client's fault: say so, log it, keep the stream
+                log.exception("ingest %s: frame %d could not be processed", slot.stream.id, seq)
+                slot.reject(seq, "server error while processing this frame")
+                continue
+            self.frames += 1
+            slot.processed(time.perf_counter() - t0)
+            if time.perf_counter() - started > YIELD_S:
+                await asyncio.sleep(0)
+                started = time.perf_counter()
+
+
+def _rig(inputs: list[LandmarkInput]) -> list[RotationFrame | str]:
+    """The rig frames of ``inputs`` (their rotations in one call), in order; for a frame whose
+    landmarks leave a segment undefined, the reason it is refused."""
+    if not inputs:
+        return []
+    R = rig_rotations(np.stack([x.world for x in inputs]))  # [n, 12, 3, 3]
+    ok = np.asarray(np.isfinite(R).all(axis=(2, 3)))  # [n, 12]
+    out: list[RotationFrame | str] = []
+    for x, Rx, okx in zip(inputs, R, ok, strict=True):
+        if okx.all():
+            out.append(x.frame(Rx))
+        else:
+            out.append(degenerate_reason(np.flatnonzero(~okx)))
+    return out

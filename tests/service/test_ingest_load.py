@@ -1,0 +1,317 @@
+"""Ingest under load: latest wins under a backlog (skipped frames counted, the newest always
+processed), admission by measured headroom (1013 "at capacity" with a reason), and
+``Broadcaster.cancel`` ending a task that swallowed a cancellation (the Python 3.11 ``wait_for``
+flaw, CPython gh-86296).
+
+The server tests run a real uvicorn on loopback; no figure here depends on the machine's speed
+(bench/ingest.py measures that).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import threading
+import time
+from collections.abc import Coroutine, Iterator
+from itertools import count
+from pathlib import Path
+from typing import Any, TypeVar
+
+import msgpack
+import numpy as np
+import pytest
+from fastapi import FastAPI
+from websockets.sync.client import connect
+
+from service.capture.worker import WorkerConfig
+from service.frames import RotationFrame
+from service.server.app import create_app
+from service.server.broadcast import Broadcaster
+from service.server.ingest.decoders import LandmarkDecoder
+from service.server.ingest.headroom import Headroom, HeadroomConfig
+from service.server.ingest.hello import parse_hello
+from service.server.ingest.link import IngestConfig
+from service.server.ingest.pump import MAX_AGE_S, QUEUE, FramePump, Slot
+from service.server.live import LiveStream, StreamExtractor
+from service.server.protocol import decode_frame
+from service.server.settings import Settings
+from service.store import SqliteStore
+from tests.service.ingest_clients import SQUAT, closed_with, landmark_frame, next_text
+from tests.service.serving import running, wait_for
+from tests.service.stick_figures import stick_figure
+
+T = TypeVar("T")
+RIG_HELLO = {"type": "hello", "protocol": 1, "kind": "landmarks"}
+_ids = count()
+
+
+def in_thread(coro: Coroutine[Any, Any, T]) -> T:
+    """Run ``coro`` on an event loop of its own thread (the main thread may hold Playwright's)."""
+    out: list[Any] = []
+
+    def run() -> None:
+        try:
+            out.append(asyncio.run(coro))
+        except BaseException as exc:  # re-raised on the caller's thread
+            out.append(exc)
+
+    th = threading.Thread(target=run)
+    th.start()
+    th.join(60)
+    assert out, "the coroutine did not finish within 60 s"
+    if isinstance(out[0], BaseException):
+        raise out[0]
+    return out[0]  # type: ignore[no-any-return]
+
+
+# -- latest wins (the pump, in process) ---------------------------------------------------------
+
+def _landmark_stream() -> tuple[LandmarkDecoder, LiveStream]:
+    setup = parse_hello(json.dumps(RIG_HELLO), max_segments=256)
+    return LandmarkDecoder(setup.info), LiveStream("pumped", None, extractor=StreamExtractor())
+
+
+def test_the_pump_skips_what_overflows_or_went_stale_and_processes_the_newest() -> None:
+    async def scenario() -> tuple[list[list[float]], list[int], list[tuple[int, str]]]:
+        decoder, stream = _landmark_stream()
+        seen: list[float] = []
+        stream.listeners.append(lambda live: seen.append(live.rotation.t))
+        refused: list[tuple[int, str]] = []
+        pump = FramePump()
+        slot = pump.open(Slot(stream=stream, fit=None, reject=lambda s, r: refused.append((s, r)),
+                              processed=lambda _: None))
+        figure = stick_figure()
+        rounds: list[list[float]] = []
+        skipped: list[int] = []
+        seq = count()
+
+        def offer(t: float, world: np.ndarray = figure) -> None:
+            pump.offer(slot, next(seq), decoder.check(landmark_frame(t, world)))
+
+        for k in range(QUEUE + 4):  # a burst over the queue: its oldest 4 go
+            offer(1.0 + k / 30)
+        await asyncio.sleep(0.2)
+        rounds.append(seen[:])
+        skipped.append(slot.skipped)
+        seen.clear()
+        offer(3.0)
+        offer(3.1)
+        time.sleep(MAX_AGE_S + 0.05)  # the loop blocked: both went stale before the pump ran
+        offer(3.2)
+        await asyncio.sleep(0.2)
+        rounds.append(seen[:])
+        skipped.append(slot.skipped)
+        offer(4.0, np.zeros((33, 3)))  # degenerate: refused by the rig, after its checks
+        await asyncio.sleep(0.2)
+        return rounds, skipped, refused
+
+    rounds, skipped, refused = in_thread(scenario())
+    assert rounds[0] == pytest.approx([1.0 + k / 30 for k in range(4, QUEUE + 4)]) and skipped[0] == 4
+    assert rounds[1] == pytest.approx([3.2]) and skipped[1] == 6
+    assert [s for s, _ in refused] == [QUEUE + 7] and "degenerate landmarks" in refused[0][1]
+
+
+def test_one_batch_rigs_every_stream_as_one_at_a_time_would() -> None:
+    async def scenario() -> tuple[list[RotationFrame], list[RotationFrame], int]:
+        pump = FramePump()
+        singles: list[RotationFrame] = []
+        batched: list[RotationFrame] = []
+        slots = []
+        for i in range(6):
+            decoder, stream = _landmark_stream()
+            stream.listeners.append(lambda live: batched.append(live.rotation))
+            slots.append((decoder, pump.open(Slot(stream=stream, fit=None, reject=lambda s, r: None,
+                                                  processed=lambda _: None))))
+            figure = stick_figure(10.0 * i, knee_flex_r=20.0 + 10 * i)
+            singles.append(LandmarkDecoder(decoder.info).decode(landmark_frame(1.0, figure)))
+            pump.offer(slots[-1][1], 0, decoder.check(landmark_frame(1.0, figure)))
+        await asyncio.sleep(0.3)
+        return singles, batched, pump.batches
+
+    singles, batched, batches = in_thread(scenario())
+    assert batches == 1 and len(batched) == 6
+    for one, many in zip(singles, batched, strict=True):
+        np.testing.assert_allclose(many.R, one.R, atol=1e-12)
+
+
+# -- over a real server ---------------------------------------------------------------------------
+
+def make_app(data_dir: Path, config: IngestConfig) -> tuple[FastAPI, SqliteStore]:
+    settings = Settings(instance=f"load{os.getpid()}-{next(_ids)}", no_auth=True)
+    source = WorkerConfig(source=f"replay:{SQUAT}", table="soma_gemx", replay_speed=1.0, loop=False)
+    store = SqliteStore(data_dir)
+    app = create_app(settings=settings, store=store, source=source, keys=None)
+    app.state.ingest.config = config
+    return app, store
+
+
+@pytest.fixture
+def served(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[tuple[str, FastAPI]]:
+    config: IngestConfig = getattr(request, "param", IngestConfig(ack_interval_s=0.2))
+    app, store = make_app(tmp_path, config)
+    with running(app) as addr:
+        yield addr, app
+    store.close()
+
+
+def test_a_backlog_is_skipped_to_its_newest_frame_and_the_count_reaches_the_client(
+        served: tuple[str, FastAPI]) -> None:
+    """A client that sends 300 frames at once (a browser tab that was frozen) gets angle frames
+    for some of them, in order, the newest among them; the rest are counted as skipped in its
+    acks and in /metrics. Latest wins: nothing queues behind the newest frame."""
+    addr, app = served
+    figure = stick_figure()
+    times = [1.0 + k / 30 for k in range(300)]
+    hub = app.state.ingest
+    with connect(f"ws://{addr}/ws/ingest") as ws:
+        ws.send(json.dumps(RIG_HELLO))
+        ready = json.loads(ws.recv(timeout=30))
+        assert ready["type"] == "ready", ready
+        slot = hub.links[ready["stream"]].slot
+        for t in times:
+            ws.send(landmark_frame(t, figure))
+        got: list[float] = []
+        ack: dict[str, Any] = {}
+        while not (got and got[-1] == times[-1] and ack.get("frames") == len(times)
+                   and ack.get("skipped") == slot.skipped):
+            message = ws.recv(timeout=30)
+            if isinstance(message, bytes):
+                doc = decode_frame(message)
+                if doc["type"] == "frame":
+                    got.append(doc["t"])
+            elif json.loads(message)["type"] == "ack":
+                ack = json.loads(message)
+        skipped = slot.skipped
+        assert skipped + hub.pump.frames == len(times)  # each frame processed or skipped, once
+    assert got == sorted(got) and set(got) <= set(times) and got[-1] == times[-1]
+    assert skipped > 0 and len(got) <= len(times) - skipped
+    assert ack["rejected"] == 0
+    wait_for(lambda: hub.skipped_closed == skipped, 10, "the closed stream's skipped frames in the hub")
+
+
+def test_metrics_show_the_ingest_hub(served: tuple[str, FastAPI]) -> None:
+    import urllib.request
+
+    addr, _ = served
+    with connect(f"ws://{addr}/ws/ingest") as ws:
+        ws.send(json.dumps(RIG_HELLO))
+        assert json.loads(ws.recv(timeout=30))["type"] == "ready"
+        with urllib.request.urlopen(f"http://{addr}/metrics", timeout=10) as r:
+            text = r.read().decode()
+    for name in ("jointangles_ingest_frames_skipped_total{stream=", "jointangles_ingest_loop_lag_ms",
+                 "jointangles_ingest_refused_at_capacity_total", "jointangles_ingest_busy"):
+        assert name in text, name
+
+
+TIGHT = IngestConfig(ack_interval_s=0.2, min_ingest_streams=1,
+                     headroom=HeadroomConfig(max_busy=1e-9, max_lag_ms=1e6))
+
+
+@pytest.mark.parametrize("served", [TIGHT], indirect=True)
+def test_without_headroom_a_new_stream_is_refused_at_capacity_and_the_first_keeps_going(
+        served: tuple[str, FastAPI]) -> None:
+    """Beyond ``min_ingest_streams`` a stream is admitted only with headroom: here none (any CPU
+    use is over the limit), so the second is closed with 1013 and a reason; the first goes on."""
+    addr, app = served
+    figure = stick_figure()
+    with connect(f"ws://{addr}/ws/ingest") as first:
+        first.send(json.dumps(RIG_HELLO))
+        assert json.loads(first.recv(timeout=30))["type"] == "ready"
+        wait_for(lambda: app.state.ingest.headroom.busy() is not None, 10, "the headroom sampler")
+        with connect(f"ws://{addr}/ws/ingest") as second:
+            error = next_text(second, "error")
+            code, reason = closed_with(second)
+        assert code == 1013 and "at capacity" in reason and "busy" in reason, (code, reason)
+        assert "at capacity" in error["reason"] and error["seq"] is None
+        assert app.state.ingest.headroom.refused == 1
+        first.send(landmark_frame(1.0, figure))
+        while True:
+            message = first.recv(timeout=10)
+            if isinstance(message, bytes) and decode_frame(message)["type"] == "frame":
+                break
+
+
+# -- units ------------------------------------------------------------------------------------
+
+class FakeCpu:
+    """Test double for ``time.process_time``: CPU seconds that the test sets."""
+
+    def __init__(self) -> None:
+        self.s = 0.0
+
+    def __call__(self) -> float:
+        return self.s
+
+
+def test_headroom_projects_the_streams_admitted_before_their_load_shows() -> None:
+    async def scenario() -> list[str | None]:
+        cpu = FakeCpu()
+        room = Headroom(HeadroomConfig(max_busy=0.8, window_s=0.5, interval_s=0.02), cpu_clock=cpu)
+        room.start()
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        while loop.time() - start < 0.3:  # 50 % busy: 0.5 CPU s per s
+            await asyncio.sleep(0.02)
+            cpu.s = 0.5 * (loop.time() - start)
+        # 10 streams open at 5 % each: room for 6 more (0.5 + 6 * 0.05 = 0.8), not all at once
+        return [room.verdict(10) for _ in range(8)]
+
+    verdicts = in_thread(scenario())
+    admitted = [v is None for v in verdicts]
+    assert admitted[:4] == [True] * 4 and admitted[-1] is False, verdicts
+    assert all("busy" in v for v in verdicts if v is not None)
+
+
+def test_headroom_refuses_while_the_loop_lags() -> None:
+    async def scenario() -> str | None:
+        room = Headroom(HeadroomConfig(max_lag_ms=20, interval_s=0.01, window_s=0.5))
+        room.start()
+        await asyncio.sleep(0.05)
+        time.sleep(0.1)  # the loop blocked for 100 ms
+        await asyncio.sleep(0.05)
+        return room.verdict(50)
+
+    reason = in_thread(scenario())
+    assert reason is not None and "lags" in reason
+
+
+def test_broadcaster_cancel_ends_a_task_that_swallowed_its_cancellation() -> None:
+    """What ``asyncio.wait_for`` does on Python 3.11 when its awaitable completes as the cancel
+    lands: the task runs on. ``Broadcaster.cancel`` cancels again until the task has ended."""
+    async def scenario() -> tuple[bool, float]:
+        async def stubborn() -> None:
+            with contextlib.suppress(asyncio.CancelledError):  # swallowed, as wait_for does
+                await asyncio.sleep(60)
+            await asyncio.sleep(60)
+
+        task = asyncio.create_task(stubborn())
+        await asyncio.sleep(0.01)
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        await asyncio.wait_for(Broadcaster.cancel(task), 20)
+        return task.done(), loop.time() - start
+
+    done, took = in_thread(scenario())
+    assert done and took < 20
+
+
+def test_frames_are_skipped_only_under_a_backlog_not_at_a_real_time_pace(served: tuple[str, FastAPI]) -> None:
+    """Sent at 30 Hz (one at a time, waiting for its angle frame), every frame is processed."""
+    addr, _ = served
+    figure = stick_figure()
+    with connect(f"ws://{addr}/ws/ingest") as ws:
+        ws.send(json.dumps(RIG_HELLO))
+        assert json.loads(ws.recv(timeout=30))["type"] == "ready"
+        got = []
+        for k in range(20):
+            ws.send(landmark_frame(1.0 + k / 30, figure))
+            while True:
+                message = ws.recv(timeout=10)
+                if isinstance(message, bytes) and (doc := decode_frame(message))["type"] == "frame":
+                    got.append(doc["t"])
+                    break
+        assert got == [1.0 + k / 30 for k in range(20)]
+        ws.send(msgpack.packb({"t": 5.0, "world": None}))
