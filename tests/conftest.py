@@ -3,8 +3,10 @@ under uvicorn replaying the squat example (tests with other needs define their o
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -12,7 +14,7 @@ import pytest
 from service.capture.supervisor import WorkerConfig
 from service.server.app import create_app
 from service.server.settings import Settings
-from service.store import SqliteStore
+from service.store import PostgresStore, SqliteStore
 from tests.service.serving import instance, running, wait_ready
 from tests.stores import backend, make_store, pg_run_database, pg_url  # noqa: F401  (fixtures)
 
@@ -20,9 +22,16 @@ SQUAT = Path(__file__).resolve().parents[1] / "examples" / "squat_soma.npz"
 
 
 @pytest.fixture
-def store(tmp_path: Path) -> Iterator[SqliteStore]:
-    """A real SQLite store in the test's own folder."""
-    s = SqliteStore(tmp_path / "data")
+def store(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[SqliteStore]:
+    """A real SQLite store in the test's own folder; with ``JOINTANGLES_TEST_STORE=postgres`` a
+    PostgreSQL one instead (a fresh schema, tests/stores.py, also in ``JOINTANGLES_DATABASE`` for
+    the command line), to run the app's tests on it."""
+    if os.environ.get("JOINTANGLES_TEST_STORE", "").strip().lower() == "postgres":
+        url = request.getfixturevalue("pg_url")
+        request.getfixturevalue("monkeypatch").setenv("JOINTANGLES_DATABASE", url)  # `keys` finds it
+        s: Any = PostgresStore(url, data_dir=tmp_path / "data")
+    else:
+        s = SqliteStore(tmp_path / "data")
     yield s
     s.close()
 
