@@ -151,6 +151,8 @@ class PostgresStore:
             connection_class=psycopg.Connection[DictRow], check=ConnectionPool.check_connection,
             kwargs={"row_factory": dict_row, "connect_timeout": max(1, math.ceil(self._timeout)),
                     "application_name": "jointangles"},
+            # a failed background reconnection is not retried for minutes: the next call that needs a
+            # connection opens one (and is unavailable, 503, while the server is away)
             name="jointangles-store", reconnect_timeout=0)
         try:
             with self._translated():
