@@ -82,7 +82,7 @@ def test_the_admin_page_and_the_favicon_are_served(server: Server) -> None:
         svg = http.get("/static/favicon.svg")
         assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml")
         assert ET.fromstring(svg.text).tag == "{http://www.w3.org/2000/svg}svg"
-        for path in ("/", "/admin", "/kiosk", "/sessions"):
+        for path in ("/", "/admin", "/live", "/kiosk", "/sessions"):
             assert '<link rel="icon" href="/static/favicon.svg"' in http.get(path).text, path
 
 
