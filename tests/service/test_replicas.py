@@ -10,7 +10,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from contextlib import closing, contextmanager
+from contextlib import ExitStack, closing, contextmanager
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -281,6 +281,25 @@ def test_a_killed_replicas_streams_leave_the_registry_within_the_ttl(tmp_path: P
         a.wait(10)
         for stale in Path("/dev/shm").glob(f"jointangles-{name}*"):  # a killed replica leaves its ring
             stale.unlink(missing_ok=True)
+
+
+def test_a_stopped_replica_tells_the_others_viewers_at_once(tmp_path: Path, redis_url: str,
+                                                            prefix: str) -> None:
+    with closing(SqliteStore(tmp_path / "a")) as store_a, closing(SqliteStore(tmp_path / "b")) as store_b:
+        a, b = replica(redis_url, prefix, store_a, source=replay()), replica(redis_url, prefix, store_b)
+        shared = f"live-{a.name}"
+        with running(b.app) as addr_b, httpx.Client(base_url=f"http://{addr_b}", timeout=30) as http_b, \
+                ExitStack() as replica_a:
+            replica_a.enter_context(running(a.app))
+            wait_listed(http_b, shared)
+            with connect(f"ws://{addr_b}/ws/streams/{shared}") as viewer:
+                assert json.loads(viewer.recv(timeout=30))["type"] == "hello"
+                frames(viewer, 5)
+                replica_a.close()  # A stops (its lifespan ends); the viewer on B stays open
+                end = next_text(viewer, "end", timeout=30)  # the goodbye, not the TTL's "no longer live"
+                assert end["stream"] == shared and "stopped" in end["reason"]
+                assert closed_with(viewer, timeout=15)[0] == 1001
+            assert listed(http_b, shared) is None  # deleted, not left to expire
 
 
 def _bus_up(addr: str) -> bool:

@@ -129,13 +129,23 @@ class RedisBus:
                 await task
         self._tasks.clear()
         if self._client is not None:
-            gone = [self._key(self.shared_id(sid)) for sid in self._outlets]
             with contextlib.suppress(redis.RedisError, OSError, TimeoutError):
-                if gone:  # this replica's streams leave the registry now, not at their TTL
-                    await asyncio.wait_for(self._client.delete(*gone), timeout=1.0)
+                await asyncio.wait_for(self._goodbye(), timeout=1.0)
             with contextlib.suppress(redis.RedisError, OSError):
                 await self._client.aclose()
         self._tickets.client.close()
+
+    async def _goodbye(self) -> None:
+        """This replica's streams leave the registry now, not at their TTL, and their viewers on
+        other replicas are told they ended (a replica that is stopped, not killed)."""
+        assert self._client is not None
+        if not self._outlets:
+            return
+        pipe = self._client.pipeline(transaction=False)
+        for outlet in self._outlets.values():
+            pipe.publish(outlet.channel, END + f"replica {self.replica!r} stopped".encode())
+            pipe.delete(self._key(outlet.shared_id))
+        await pipe.execute()
 
     def attach(self, stream_id: str, stream: LiveStream) -> None:
         if stream_id in self._outlets:
