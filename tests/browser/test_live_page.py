@@ -276,9 +276,11 @@ def test_nobody_in_view_blanks_the_numbers_and_says_so(browser: Any, serve: Any)
         page.goto(f"{server.base}/live?exercise=gait")
         page.wait_for_function("window.live.latest && window.live.latest.valid", timeout=15000)
         page.wait_for_function("window.live.latest && !window.live.latest.valid", timeout=20000)
-        page.wait_for_timeout(200)
-        banner = page.inner_text("[data-testid=banner]")
-        values = values_of(page)
+        page.wait_for_function("document.querySelector('[data-testid=banner]').textContent"
+                               ".includes('No person')", timeout=5000)  # once nobody was seen for 0.4 s
+        banner, values = page.evaluate("[document.querySelector('[data-testid=banner]').textContent, "
+                                       "Array.from(document.querySelectorAll('[data-testid^=value-] .num'), "
+                                       "e => e.textContent)]")  # one moment: the person may walk back in
         page.screenshot(path=str(artifact("live-nobody.png")))
         page.wait_for_function("window.live.latest.valid", timeout=20000)  # they walk in again
         page.wait_for_timeout(200)

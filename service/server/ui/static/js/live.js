@@ -251,13 +251,20 @@ function trackRepetitions(frame) {
   }
 }
 
+/** "No person in view" is said once nobody was seen for this long (a frame or two without a
+ * pose, e.g. the fit catching up, only blanks the numbers: the message does not flicker). */
+const NO_PERSON_HOLD_MS = 400;
+
 function render() {
   requestAnimationFrame(render);
   const f = state.latest;
   const live = state.streamState === "live";
   const person = live && f && f.valid;
+  if (person || !f) state.nobodySince = null;
+  else if (state.nobodySince == null) state.nobodySince = performance.now();
+  const nobody = live && f && !f.valid && performance.now() - state.nobodySince >= NO_PERSON_HOLD_MS;
   if (!state.cameraProblem) {
-    banner(live ? (f && !f.valid ? `No person in view${f.reason && !patient ? ` (${f.reason})` : ""}. Step into the camera's view.` : "")
+    banner(live ? (nobody ? `No person in view${f.reason && !patient ? ` (${f.reason})` : ""}. Step into the camera's view.` : "")
       : state.statusText, !live && !["connecting", "finished", "reconnecting", "stalled"].includes(state.streamState));
   }
   if (!f || (f.seq === state.renderedSeq && live)) {
@@ -425,14 +432,18 @@ function attach(s) {
   s.addEventListener("status", (e) => {
     state.streamState = e.detail.state;
     state.statusText = patient ? patientText(s, e.detail) : e.detail.text;
+    if (!patient && s.refusal && /may not open \/ws\/camera/.test(s.refusal.reason || "")) {
+      state.statusText = `Not allowed: ${s.refusal.reason}. Choose “My webcam (pose runs here)” instead: `
+        + "your own preview, never recorded.";
+    }
     const pill = $("status");
     pill.dataset.state = e.detail.state;
     pill.textContent = { live: "Live", stalled: patient ? "Waiting" : "Stalled", reconnecting: "Reconnecting",
       connecting: "Connecting", refused: patient ? "Stopped" : "Refused", ended: "Ended" }[e.detail.state]
       || e.detail.state;
     if (e.detail.state !== "live" && chart && state.latest) chart.gap(state.latest.t + 1e-3);
-    if (s.refusal && sender) sender.stop(); // refused or over: nothing more to send (never retried)
-    if (s.refusal && patient) endPatient(state.statusText);
+    if (s.refusal) releaseCamera(); // refused or over: nothing more to send (never retried)
+    if (s.refusal && patient) $("finish").hidden = true;
   });
   s.addEventListener("message", (e) => {
     const msg = e.detail.msg;
@@ -451,14 +462,10 @@ function patientText(s, { state: st, text }) {
   return text;
 }
 
-/** The patient's session is over or refused: the camera is released and Finish goes away. */
-function endPatient(text) {
+/** Refused or over: the sender stops and the camera is released (its light goes off). */
+function releaseCamera() {
   if (sender) sender.stop();
-  if (pose) pose.close();
-  pose = null;
   for (const track of $("video").srcObject?.getTracks() || []) track.stop();
-  $("finish").hidden = true;
-  state.statusText = text;
 }
 
 async function serverPreview(hello) {
