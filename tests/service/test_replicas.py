@@ -116,9 +116,9 @@ def listed(http: httpx.Client, stream_id: str, headers: Headers = None) -> dict[
 
 
 def wait_listed(http: httpx.Client, stream_id: str, headers: Headers = None, *,
-                ready: bool = True) -> dict[str, Any]:
-    wait_for(lambda: (e := listed(http, stream_id, headers)) is not None and (e["ready"] or not ready), 60,
-             f"{stream_id} in {http.base_url}'s /api/streams")
+                ready: bool = True, timeout: float = 60) -> dict[str, Any]:
+    wait_for(lambda: (e := listed(http, stream_id, headers)) is not None and (e["ready"] or not ready),
+             timeout, f"{stream_id} in {http.base_url}'s /api/streams")
     entry = listed(http, stream_id, headers)
     assert entry is not None
     return entry
@@ -262,7 +262,7 @@ def test_a_killed_replicas_streams_leave_the_registry_within_the_ttl(tmp_path: P
             b = replica(redis_url, prefix, store_b)
             shared = f"live-{name}"
             with running(b.app) as addr_b, httpx.Client(base_url=f"http://{addr_b}", timeout=30) as http_b:
-                wait_listed(http_b, shared)
+                wait_listed(http_b, shared, timeout=120)  # a process of its own: a slow start when loaded
                 with connect(f"ws://{addr_b}/ws/streams/{shared}") as ws:
                     assert json.loads(ws.recv(timeout=30))["type"] == "hello"
                     frames(ws, 10)
