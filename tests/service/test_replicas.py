@@ -318,7 +318,7 @@ def _until_closed(ws: ClientConnection, timeout: float) -> Close:
     return closed.value.rcvd
 
 
-def test_a_redis_outage_is_a_gap_then_frames_again(tmp_path: Path, redis_url: str) -> None:
+def test_a_redis_outage_is_a_gap_then_frames_again(tmp_path: Path) -> None:
     port = free_port()
     url = f"redis://127.0.0.1:{port}"
     with throwaway_redis(port) as server, closing(SqliteStore(tmp_path / "a")) as store_a, \
