@@ -81,13 +81,32 @@ def url_with_schema(url: str, schema: str) -> str:
             f"?options={quote(f'-csearch_path={schema}', safe='')}")
 
 
+RUN_PREFIX = "jointangles_test_"
+
+
+def _drop_leftovers(conn: psycopg.Connection[Any], url: str) -> None:
+    """Drop the run databases of killed runs on this machine (a loopback server only: there the
+    name's pid is a local process id, and a dead one's run will never drop its database)."""
+    host = str(psycopg.conninfo.conninfo_to_dict(url).get("host") or "localhost")
+    if (host not in ("127.0.0.1", "localhost", "::1") and not host.startswith("/")) \
+            or not os.path.isdir("/proc/self"):  # no /proc (macOS): no way to tell a dead run
+        return
+    names = [r[0] for r in conn.execute("SELECT datname FROM pg_database WHERE datname LIKE %s",
+                                        (RUN_PREFIX + "%",))]
+    for name in names:
+        pid = name[len(RUN_PREFIX):].split("_", 1)[0]
+        if pid.isdigit() and not os.path.exists(f"/proc/{pid}"):
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
 @pytest.fixture(scope="session")
 def pg_run_database() -> Iterator[str]:
     """This run's own database (conninfo), dropped when the run ends."""
     admin = database_url_for_tests()
     postgres_or_skip(admin)
-    name = f"jointangles_test_{os.getpid()}_{secrets.token_hex(4)}"
+    name = f"{RUN_PREFIX}{os.getpid()}_{secrets.token_hex(4)}"
     with psycopg.connect(admin, autocommit=True) as conn:
+        _drop_leftovers(conn, admin)
         conn.execute(f'CREATE DATABASE "{name}"')
     try:
         yield _with_dbname(admin, name)
