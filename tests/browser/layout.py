@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["layout_problems", "font_px"]
+__all__ = ["font_px", "layout_problems"]
 
 _MEASURE = r"""
 (selectors) => {
@@ -24,7 +24,8 @@ _MEASURE = r"""
   const boxes = [];
   const clippers = (el) => {
     const list = [];
-    for (let p = el.parentElement; p && p !== document.body && p !== document.documentElement; p = p.parentElement) {
+    const top = [document.body, document.documentElement];
+    for (let p = el.parentElement; p && !top.includes(p); p = p.parentElement) {
       const s = getComputedStyle(p);
       if (s.overflowX !== 'visible' || s.overflowY !== 'visible') list.push(p);
     }
@@ -47,14 +48,16 @@ _MEASURE = r"""
       }
       for (const p of clippers(el)) {
         const q = p.getBoundingClientRect();
-        if (r.left < q.left - SLACK || r.top < q.top - SLACK || r.right > q.right + SLACK || r.bottom > q.bottom + SLACK) {
+        if (r.left < q.left - SLACK || r.top < q.top - SLACK ||
+            r.right > q.right + SLACK || r.bottom > q.bottom + SLACK) {
           out.push(`${name(el, sel)}: cut by its ancestor <${p.tagName.toLowerCase()}` +
                    `${p.id ? ' id=' + p.id : ''}${p.className ? ' class=' + p.className : ''}> (overflow)`);
           break;
         }
       }
       if (el.scrollWidth > el.clientWidth + SLACK && getComputedStyle(el).overflowX !== 'visible') {
-        out.push(`${name(el, sel)}: its own content is cut horizontally (${el.scrollWidth} > ${el.clientWidth})`);
+        out.push(`${name(el, sel)}: its own content is cut horizontally ` +
+                 `(${el.scrollWidth} > ${el.clientWidth})`);
       }
       boxes.push([name(el, sel), el, r]);
     }
