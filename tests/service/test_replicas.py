@@ -13,6 +13,7 @@ from collections.abc import Iterator
 from contextlib import ExitStack, closing, contextmanager
 from dataclasses import dataclass
 from functools import partial
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -340,9 +341,11 @@ def test_a_redis_outage_is_a_gap_then_frames_again(tmp_path: Path) -> None:
                 refused = http_b.post("/api/tickets", json={"path": f"/ws/streams/{shared}"})
                 assert refused.status_code == 503 and "Redis" in refused.json()["detail"]
                 with throwaway_redis(port):  # back, empty
-                    after = frames(ws, 15, timeout=30)
-                    assert after[0]["seq"] > before[-1]["seq"] + 1, "a gap where Redis was down"
-                    assert [f["seq"] for f in after] == sorted(f["seq"] for f in after)
+                    after = frames(ws, 30, timeout=30)  # the first may have been in flight before the kill
+                    seqs = [f["seq"] for f in before[-1:] + after]
+                    assert all(b > a for a, b in pairwise(seqs)), f"in order: {seqs}"
+                    assert max(b - a for a, b in pairwise(seqs)) > 10, \
+                        f"a gap where Redis was down: {seqs}"
                     assert wait_listed(http_b, shared)["replica"] == a.name  # registered again
                     for addr in (addr_a, addr_b):
                         wait_for(partial(_bus_up, addr), 30, f"{addr} to see Redis answering again")
