@@ -1,6 +1,7 @@
 # jointangles scaled out: nginx in front of two API replicas that share PostgreSQL (sessions, keys,
 # audit) and Redis (live streams, tickets); docs/scaling.md says what lives where.
 #
+#   python3 -c 'import secrets; print(secrets.token_hex(32))' > deploy/audit-subject.key  # once
 #   POSTGRES_PASSWORD=... JOINTANGLES_PUBLIC_URL=https://clinic.example \
 #       docker compose -f deploy/compose.yaml up -d --build
 #   docker compose -f deploy/compose.yaml run --rm api-1 keys create --role admin --name ops
@@ -30,6 +31,7 @@ x-api: &api
       condition: service_healthy
     redis:
       condition: service_healthy
+  secrets: [audit_subject_key]
   healthcheck:
     test: ["CMD", "/app/.venv/bin/python", "-c", "import json, sys, urllib.request; body = json.load(urllib.request.urlopen('http://127.0.0.1:8000/health', timeout=4)); sys.exit(0 if body['status'] == 'ok' else 1)"]
     interval: 10s
@@ -42,6 +44,10 @@ x-api-env: &api-env
   JOINTANGLES_DATABASE: postgresql://jointangles:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/jointangles
   JOINTANGLES_REDIS: redis://redis:6379/0
   JOINTANGLES_REDIS_PREFIX: "jointangles:"
+  # Every replica of one database needs the same audit subject key (a replica with another one
+  # refuses to start, docs/store.md); it stays outside the database, as a compose secret. Keep a
+  # copy with the database's backups: without it old audit rows no longer match a subject query.
+  JOINTANGLES_SUBJECT_KEY_FILE: /run/secrets/audit_subject_key
 
 services:
   api-1:
@@ -104,6 +110,10 @@ services:
       interval: 5s
       timeout: 3s
       retries: 10
+
+secrets:
+  audit_subject_key:
+    file: ./audit-subject.key  # 64 hex digits, made once (see the top of this file); never committed
 
 volumes:
   api-1-data:
