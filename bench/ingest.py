@@ -40,6 +40,7 @@ import asyncio
 import contextlib
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -299,16 +300,25 @@ async def load(spec: dict[str, Any]) -> dict[str, Any]:
     period = 1.0 / RATE_HZ
     stop = asyncio.Event()
 
-    async def open_one(i: int) -> None:
-        _, p = await loop.create_connection(lambda: Patient("127.0.0.1", spec["port"], hello),
-                                            "127.0.0.1", spec["port"])
-        patients.append(p)
-        try:
-            await asyncio.wait_for(p.ready, 30)
-        except (ConnectionError, TimeoutError) as exc:
-            refused[f"{p.close_code}: {p.close_reason or exc}"[:90]] += 1
+    retry_until = time.monotonic() + n / spec["ramp"] + spec["warmup"] / 2
+
+    async def open_one(i: int) -> None:  # a refused patient tries again (0.5 s doubling) for a while
+        backoff = 0.5
+        while True:
+            _, p = await loop.create_connection(lambda: Patient("127.0.0.1", spec["port"], hello),
+                                                "127.0.0.1", spec["port"])
+            patients.append(p)
+            try:
+                await asyncio.wait_for(p.ready, 30)
+            except (ConnectionError, TimeoutError) as exc:
+                if time.monotonic() + backoff < retry_until:
+                    await asyncio.sleep(backoff)
+                    backoff = min(5.0, 2 * backoff)
+                    continue
+                refused[re.sub(r"\d+", "N", f"{p.close_code}: {p.close_reason or exc}")[:100]] += 1
+                return
+            admitted.append(((i * 37) % frames, p))
             return
-        admitted.append(((i * 37) % frames, p))
 
     async def sender() -> None:  # every patient one frame per period, phases spread
         start = time.monotonic()
@@ -394,8 +404,9 @@ def run_load(spec: dict[str, Any]) -> None:
 
 
 # -- the orchestration (this process) ------------------------------------------------------
-def run_one(args: argparse.Namespace, patients: int, fit: bool) -> dict[str, Any]:
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+def run_one(args: argparse.Namespace, patients: int, fit: bool, tree: Path = ROOT) -> dict[str, Any]:
+    """One count on the service of ``tree`` (this checkout, or ``--baseline``)."""
+    env = dict(os.environ, PYTHONPATH=str(tree) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     with tempfile.TemporaryDirectory(prefix="ingest-bench-") as data:
         spec = {"core": args.server_core, "nice": args.nice, "data_dir": data,
                 "max_streams": max(1000, patients)}
@@ -403,7 +414,7 @@ def run_one(args: argparse.Namespace, patients: int, fit: bool) -> dict[str, Any
         if args.logs:
             log = open(Path(args.logs) / f"server-{patients}{'-fit' if fit else ''}.log", "w")  # noqa: SIM115
         srv = subprocess.Popen([sys.executable, __file__, "--role", "server", "--spec", json.dumps(spec)],
-                               stdout=subprocess.PIPE, stderr=log, text=True, env=env, cwd=ROOT)
+                               stdout=subprocess.PIPE, stderr=log, text=True, env=env, cwd=tree)
         try:
             assert srv.stdout is not None
             line = srv.stdout.readline().split()
@@ -438,16 +449,17 @@ def run_one(args: argparse.Namespace, patients: int, fit: bool) -> dict[str, Any
                 log.close()
 
 
-HEADER = ("path  offered admitted refused  srvCPU worker client  delivered  p50 ms  p99 ms   max ms  "
+HEADER = ("code    path  offered admitted refused  srvCPU worker client  delivered  p50 ms  p99 ms   max ms  "
           "skipped  ms/frame  load")
 
 
-def row(r: dict[str, Any], base_cpu_s: float | None) -> str:
+def row(r: dict[str, Any], base_cpu_s: float | None, code: str) -> str:
     per = float("nan")
     if r["sent"] and base_cpu_s is not None:
         per = (r["server_cpu_s"] - base_cpu_s) / r["sent"] * 1e3
     refused = sum(r["refused"].values())
-    return (f"{'fit' if r['fit'] else 'rig':4s}  {r['patients']:7d} {r['admitted']:8d} {refused:7d}  "
+    path = "fit" if r["fit"] else "rig"
+    return (f"{code:6s}  {path:4s}  {r['patients']:7d} {r['admitted']:8d} {refused:7d}  "
             f"{100 * r['server_cpu']:5.1f}% {100 * r['children_cpu']:5.1f}% {100 * r['client_cpu']:5.1f}%  "
             f"{100 * r['delivered']:8.1f}%  {r['p50']:6.1f}  {r['p99']:6.1f}  {r['max']:7.1f}  "
             f"{r['skipped']:7d}  {per:8.3f}  {r['loadavg']:4.1f}")
@@ -462,7 +474,11 @@ def main() -> None:
     ap.add_argument("--fit", type=int, nargs="*", default=[5, 10], help="body-model fit patient counts")
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--warmup", type=float, default=3.0)
-    ap.add_argument("--ramp", type=float, default=50.0, help="patients opened per second")
+    ap.add_argument("--ramp", type=float, default=10.0, help="patients opened per second (a refused one "
+                    "retries, 0.5 s doubling to 5 s, until the middle of the warm-up)")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="another checkout (e.g. git archive of an older commit): each count is run on its "
+                         "service first, then on this one's, in the same run")
     ap.add_argument("--server-core", type=int, default=0)
     ap.add_argument("--client-core", type=int, default=1)
     ap.add_argument("--nice", type=int, default=0,
@@ -483,16 +499,20 @@ def main() -> None:
           f"{RATE_HZ:g} Hz per patient; server on core {args.server_core}, load on core {args.client_core}, "
           f"nice {args.nice}")
     print(HEADER)
-    results, base = [], None
+    results: list[dict[str, Any]] = []
+    base: dict[str, float] = {}
+    trees = [("before", args.baseline.resolve()), ("after", ROOT)] if args.baseline else [("this", ROOT)]
     for fit, counts in ((False, args.patients), (True, args.fit)):
         for n in counts:
-            r = run_one(args, n, fit)
-            if n == 0:
-                base = r["server_cpu_s"]
-            results.append(r)
-            print(row(r, base), flush=True)
-            if r["refused"] or r["closed_after_ready"]:
-                print(f"      refused: {r['refused']}  closed after ready: {r['closed_after_ready']}")
+            for code, tree in trees:
+                r = run_one(args, n, fit, tree)
+                r["code"] = code
+                if n == 0:
+                    base[code] = r["server_cpu_s"]
+                results.append(r)
+                print(row(r, base.get(code), code), flush=True)
+                if r["refused"] or r["closed_after_ready"]:
+                    print(f"        refused: {r['refused']}  closed after ready: {r['closed_after_ready']}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
 

@@ -60,6 +60,7 @@ class Subscriber:
         self.wakeup = asyncio.Event()
         self.stats = ClientStats()
         self.hello: str | None = None  # sent before anything queued; never dropped
+        self.urgent: deque[bytes | str] = deque()  # sent after the hello, before the queue; never dropped
         self.closed_reason = ""  # set when the client must be closed with 1013 (too slow)
         self.ended = ""  # set when the stream itself ended (close with 1001 after the queue)
 
@@ -67,6 +68,12 @@ class Subscriber:
         """Send ``hello`` next, ahead of the queue; frames of an older layout are discarded."""
         self.queue.clear()
         self.hello = hello
+        self.wakeup.set()
+
+    def tell(self, message: bytes | str) -> None:
+        """Send ``message`` ahead of the queued frames and never drop it (an ``error`` for a refused
+        frame: the caller bounds how many it tells, e.g. one per client message)."""
+        self.urgent.append(message)
         self.wakeup.set()
 
     def offer(self, message: bytes | str) -> None:
@@ -132,10 +139,12 @@ class Broadcaster:
         while True:
             await sub.wakeup.wait()
             sub.wakeup.clear()
-            while sub.queue or sub.hello is not None:
+            while sub.queue or sub.urgent or sub.hello is not None:
                 if sub.hello is not None:
                     message: bytes | str = sub.hello
                     sub.hello = None
+                elif sub.urgent:
+                    message = sub.urgent.popleft()
                 else:
                     message = sub.queue.popleft()
                 try:  # asyncio.timeout, not wait_for: no task per send (3.11's wait_for makes one)

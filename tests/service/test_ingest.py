@@ -437,11 +437,15 @@ def test_a_patient_invite_records_its_own_session_from_landmarks(tmp_path: Path)
             assert wait_for(lambda: store.get_session(session.id).state.value == "stopped", timeout=10)
             with pytest.raises(InvalidStatus):  # an invite cannot watch the clinic's camera
                 connect(f"ws://{addr}/ws/live?invite={token}").close()
+            hub: IngestHub = app.state.ingest
+            assert wait_for(lambda: not hub.links)  # the connection's skipped frames are in the hub
         stored = store.get_session(session.id)
         summary = store.get_summary(session.id)
     finally:
         store.close()
-    assert stored.n_frames == 90 and stored.channels[0] == "pelvis_tilt"
+    # every frame recorded but those a loaded machine skipped (stale: the recording shows the gap)
+    assert stored.n_frames + hub.skipped_closed == 90 and stored.n_frames >= 60
+    assert stored.channels[0] == "pelvis_tilt"
     # the provenance is the recorded stream's: the browser's MediaPipe table, not the clinic's
     assert stored.provenance["table"]["id"] == "mediapipe_landmarks"
     assert stored.provenance["table"]["status"] == "geometric"

@@ -10,8 +10,9 @@ A sampler task (started by the first ingest connection, ``Headroom.start``) wake
 
 ``verdict(streams)`` refuses (returns the reason) when the largest lag in the window exceeds
 ``max_lag_ms``, or when ``busy`` plus the expected cost of the streams admitted within the last
-``window_s`` (their load is not yet in the measurement: a ramp of new patients would otherwise
-all be admitted before the first is felt) and of one more stream exceeds ``max_busy``. A stream's
+``window_s`` (their load is not yet wholly in the measurement: a ramp of new patients would
+otherwise all be admitted before the first is felt; each counts for the part of the window it
+has not yet been in) and of one more stream exceeds ``max_busy``. A stream's
 expected cost is ``busy`` over the streams open (an over-estimate: it charges the replica's
 own base load to them), or ``default_cost`` while none is. The admitted streams then keep a
 bounded latency: a refused one is closed with 1013 and may try again later (docs/protocol.md).
@@ -59,9 +60,10 @@ class Headroom:
 
     def start(self) -> None:
         """Start the sampler on the running loop (once; again if its loop has gone)."""
-        if self._task is None or self._task.done():
+        loop = asyncio.get_running_loop()
+        if self._task is None or self._task.done() or self._task.get_loop() is not loop:
             self._samples.clear()
-            self._task = asyncio.get_running_loop().create_task(self._sample(), name="ingest headroom")
+            self._task = loop.create_task(self._sample(), name="ingest headroom")
 
     async def _sample(self) -> None:
         loop = asyncio.get_running_loop()
@@ -99,7 +101,9 @@ class Headroom:
         busy = self.busy()
         if busy is not None:
             cost = busy / streams if streams else cfg.default_cost
-            projected = busy + cost * (len(self._admitted) + 1)
+            # an admission's load shows in the window's average as the window moves past it
+            recent = sum(1.0 - (now - at) / cfg.window_s for at in self._admitted)
+            projected = busy + cost * (recent + 1)
             if projected > cfg.max_busy:
                 return self._refuse(f"ingest is at capacity: the server is {100 * busy:.0f} % busy, "
                                     f"{100 * projected:.0f} % with this stream (limit "

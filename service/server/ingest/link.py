@@ -7,9 +7,10 @@ broadcaster's rules), so a client that does not read never blocks the server. A 
 connection gets an ``error`` (seq null) and a close: 1008 for a refused hello or access, 1009
 for a message over the size limit, 1013 when at capacity or too slow, 1011 when a task failed.
 
-A refused frame's ``error`` is never dropped by that latest-wins rule: ``reject`` queues it and
-the receive loop awaits ``delivered`` before reading the next message, so a client that sends a
-burst of bad frames is answered for every one (and is slowed to the pace at which it reads).
+A refused frame's ``error`` is never dropped by that latest-wins rule: ``reject`` sends it ahead
+of the queued frames (``Subscriber.tell``) and the receive loop awaits ``delivered`` before reading
+the next message, so a client that sends a burst of bad frames is answered for every one (and is
+slowed to the pace at which it reads), even while the ingest pump publishes its angle frames.
 
 A running connection follows its grant (``service.server.grants``, kind ``INGEST``): ``run_link``
 registers the key (a ticket carries its key's) or invite that opened it in ``Runtime.grants`` and
@@ -251,12 +252,13 @@ def error_message(seq: int | None, reason: str) -> str:
 
 
 def reject(link: Link, sub: Subscriber, seq: int, reason: str) -> str:
-    """Count a refused frame and queue its ``error`` for the client; returns the message queued
-    (await ``delivered`` for it before queueing more, or a burst can push it out of the queue)."""
+    """Count a refused frame and send its ``error`` to the client ahead of the angle frames, never
+    dropped (``Subscriber.tell``); returns the message (the receive loop awaits ``delivered`` for
+    it before reading on, so that a client sending bad frames is slowed to its own pace)."""
     link.rejected += 1
     link.last_error = reason
     message = error_message(seq, reason)
-    sub.offer(message)
+    sub.tell(message)
     return message
 
 
@@ -266,7 +268,7 @@ async def delivered(sub: Subscriber, message: bytes | str, timeout_s: float = DE
     loop = asyncio.get_running_loop()
     deadline = loop.time() + timeout_s
     delay = 0.0
-    while any(queued is message for queued in sub.queue):
+    while any(queued is message for queued in sub.urgent):
         if sub.closed_reason or sub.ended or loop.time() > deadline:
             return
         await asyncio.sleep(delay)

@@ -87,9 +87,10 @@ class FramePump:
 
     def open(self, slot: Slot) -> Slot:
         """Start the task if it is not running (on the running loop); returns ``slot``."""
-        if self._task is None or self._task.done():
+        loop = asyncio.get_running_loop()
+        if self._task is None or self._task.done() or self._task.get_loop() is not loop:
             self._wakeup = asyncio.Event()
-            self._task = asyncio.get_running_loop().create_task(self._run(), name="ingest pump")
+            self._task = loop.create_task(self._run(), name="ingest pump")
         return slot
 
     def close(self, slot: Slot) -> None:
@@ -128,7 +129,10 @@ class FramePump:
             taken = [(slot, seq, frame) for slot in batch for seq, frame in slot.fresh(now)]
             if taken:
                 self.batches += 1
-                await self._process(taken)
+                try:
+                    await self._process(taken)
+                except Exception:  # a bug: the pump must go on for every other stream
+                    log.exception("ingest pump: a batch of %d frames failed", len(taken))
 
     async def _process(self, taken: list[tuple[Slot, int, Pending]]) -> None:
         rig_at = [i for i, (slot, _, frame) in enumerate(taken)
