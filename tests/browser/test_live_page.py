@@ -265,6 +265,11 @@ def test_the_server_camera_preview_shows_the_image_with_the_skeleton(browser: An
         assert "geometric" in page.inner_text("[data-testid=warning]")  # MediaPipe: not validated
         body = page.inner_text("body")
         assert body.lower().count("not validated") == 1, body  # once per screen, not on every card
+        assert ") (" not in body and "(right" not in body and "(left" not in body, body  # label brackets
+        assert "thigh to trunk" in page.inner_text("[data-testid=card-hip_flexion_r] .qualifier")
+        # three rows of cards under the warning line still fit 1280x720
+        problems = layout_problems(page, ["#warning", *(p for p in CLINICIAN_PARTS if "has-target" not in p)])
+        assert not problems, problems
         page.screenshot(path=str(artifact("live-preview.png")))
     assert drawn > 200, "no skeleton was drawn over the preview"
 

@@ -141,10 +141,10 @@ def test_a_patient_link_shows_only_the_patient_screen_at_every_size(camera_brows
             shown = {sel: page.is_visible(sel) for sel in CLINICIAN_CONTROLS}
             title, instruction = page.inner_text("#p-title"), page.inner_text("#instruction")
             target = page.inner_text("[data-testid=target-line]")
-            page.wait_for_function("['IN RANGE', 'BELOW TARGET', 'ABOVE TARGET']"
-                                   ".includes(document.querySelector('[data-testid=cue]').textContent)",
-                                   timeout=20000)  # "—" while nobody is in view
-            cue = page.inner_text("[data-testid=cue]")
+            cue = page.wait_for_function(  # "—" while nobody is in view: read it when a word is shown
+                "(() => { const t = document.querySelector('[data-testid=cue]').textContent;"
+                " return ['IN RANGE', 'BELOW TARGET', 'ABOVE TARGET'].includes(t) ? t : null; })()",
+                timeout=20000).json_value()
             assert not page.is_visible("#key-dialog")  # the link is all a patient needs
     assert all(not p for p in found.values()), found
     assert not [sel for sel, visible in shown.items() if visible], shown

@@ -37,11 +37,13 @@ export function labelOf(channel) {
   const side = sideOf(channel.name);
   let text = (channel.label || channel.name).trim();
   let qualifier = "";
-  const m = text.match(/^(.*?)\s*\(([^()]*)\)\s*$/);
-  if (m && m[1]) {
-    if (["right", "left"].includes(m[2].trim().toLowerCase())) text = m[1];
-    else { text = m[1]; qualifier = m[2].trim(); }
+  const last = () => text.match(/^(.*?)\s*\(([^()]*)\)\s*$/); // "name (inside)": [_, name, inside]
+  let m = last();
+  if (m && m[1] && ["right", "left"].includes(m[2].trim().toLowerCase())) { // "... (right)"
+    text = m[1];
+    m = last();
   }
+  if (m && m[1]) { text = m[1]; qualifier = m[2].trim(); }
   const named = side && new RegExp(`\\b${side}\\b`, "i").test(text);
   return { name: text, qualifier, side, short: text, full: side && !named ? `${text}, ${side}` : text };
 }
