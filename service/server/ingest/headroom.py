@@ -34,7 +34,7 @@ class HeadroomConfig:
     """Limits of ``Headroom`` (see module docstring); ``max_busy`` is a fraction of one core."""
 
     max_lag_ms: float = 50.0
-    max_busy: float = 0.9
+    max_busy: float = 0.75
     window_s: float = 1.0
     interval_s: float = 0.05
     default_cost: float = 0.01  # a stream's share of a core before any is measured (1 %)
