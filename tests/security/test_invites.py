@@ -51,8 +51,11 @@ def invited(http: httpx.Client, store: SqliteStore) -> tuple[str, str]:
 
 @contextmanager
 def patient(addr: str, token: str) -> Iterator[ClientConnection]:
-    """The patient's page: an ingest connection with the invite, past its ``ready``."""
-    with connect(f"ws://{addr}/ws/ingest?invite={token}") as ws:
+    """The patient's page: an ingest connection with the invite, past its ``ready``. It buffers
+    whatever comes back (a page reads everything): with websockets' default ``max_queue`` the
+    client stops reading once 16 angle frames are unread, the server's close reply waits behind
+    them, and every close took the client's whole 10 s close timeout."""
+    with connect(f"ws://{addr}/ws/ingest?invite={token}", max_queue=None) as ws:
         ws.send(json.dumps(HELLO))
         doc = json.loads(ws.recv(timeout=30))
         assert doc["type"] == "ready", doc
@@ -60,16 +63,25 @@ def patient(addr: str, token: str) -> Iterator[ClientConnection]:
 
 
 def send(ws: ClientConnection, t0: float, n: int = 30) -> None:
+    """``n`` frames at 30 Hz, paced as a page sends them (ingest keeps only the newest of a burst)."""
     for k in range(n):
         ws.send(landmark_frame(t0 + k / 30, FIGURE))
+        time.sleep(1 / 30)
 
 
 def state(store: SqliteStore, sid: str) -> SessionState:
     return store.get_session(sid).state
 
 
+#: frames of 30 that a loaded machine may skip as stale (ingest degrades to latest-wins past
+#: ``pump.MAX_AGE_S``); a threshold of 30 k - SKIPPABLE after k sends still proves that the k-th
+#: connection recorded frames, since the earlier ones sent at most 30 (k - 1)
+SKIPPABLE = 10
+
+
 def frames(store: SqliteStore, sid: str, n: int, what: str) -> None:
-    wait_for(lambda: store.get_session(sid).n_frames >= n, 10.0, what)
+    """Wait until the session holds the frames of ``n`` sent, less what ingest may skip."""
+    wait_for(lambda: store.get_session(sid).n_frames >= n - SKIPPABLE, 10.0, what)
 
 
 def summarised(store: SqliteStore, sid: str) -> None:
@@ -99,7 +111,8 @@ def test_a_second_connection_with_the_same_invite_takes_over(
             assert finish(second)[0] == 1000
     wait_for(lambda: state(store, sid) is SessionState.STOPPED, 5.0, "the finish")
     stored = store.get_session(sid)
-    assert stored.n_frames == 60 and stored.t_last == pytest.approx(2.0 + 29 / 30)
+    # the newest frame is always processed: the last one sent is the last one stored
+    assert 60 - SKIPPABLE <= stored.n_frames <= 60 and stored.t_last == pytest.approx(2.0 + 29 / 30)
     summarised(store, sid)
 
 
@@ -121,7 +134,8 @@ def test_a_closed_connection_resumes_within_the_grace(
         assert finish(ws)[0] == 1000
     wait_for(lambda: state(store, sid) is SessionState.STOPPED, 5.0, "the finish")
     t = store.read_series(sid).t
-    assert len(t) == 60 and float(np.max(np.diff(t))) == pytest.approx(5.0 - 29 / 30)  # the gap shows
+    gap = float(np.max(np.diff(t)))  # the drop shows, widened by at most the frames skipped around it
+    assert 60 - SKIPPABLE <= len(t) <= 60 and 5.0 - 29 / 30 - 1e-6 <= gap <= 5.0 - 29 / 30 + SKIPPABLE / 30
 
 
 def test_the_grace_running_out_stops_and_summarises_the_session(
@@ -149,7 +163,7 @@ def test_finish_ends_the_session_at_once(server: tuple[str, httpx.Client], store
     assert code == 1000 and "finished" in reason
     wait_for(lambda: state(store, sid) is SessionState.STOPPED, 2.0, "the finish")
     summarised(store, sid)
-    assert store.get_session(sid).n_frames == 30
+    assert 30 - SKIPPABLE <= store.get_session(sid).n_frames <= 30
 
 
 def serve(store: SqliteStore) -> FastAPI:
@@ -169,7 +183,7 @@ def test_a_waiting_session_survives_a_restart_until_its_deadline(store: SqliteSt
             assert finish(ws)[0] == 1000
         wait_for(lambda: state(store, sid) is SessionState.STOPPED, 5.0, "the finish")
     t = store.read_series(sid).t
-    assert len(t) == 60 and bool(np.all(np.diff(t) > 0))
+    assert 60 - SKIPPABLE <= len(t) <= 60 and bool(np.all(np.diff(t) > 0))
 
 
 def left_waiting(store: SqliteStore) -> tuple[str, str]:
