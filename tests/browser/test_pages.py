@@ -11,7 +11,7 @@ import pytest
 from tests.browser.conftest import ROOT, artifact, guarded_page, replay
 
 SQUAT = ROOT / "examples" / "squat_soma.npz"
-PAGES = ["/", "/live", "/kiosk", "/sessions"]
+PAGES = ["/", "/live", "/kiosk", "/sessions", "/admin"]
 VENDORED = [("/vendor/mediapipe-pose/pose.js", "javascript"),
             ("/vendor/mediapipe-pose/pose_solution_simd_wasm_bin.wasm", "application/wasm"),
             ("/vendor/uplot/uPlot.esm.js", "javascript"), ("/vendor/msgpack/index.mjs", "javascript")]
