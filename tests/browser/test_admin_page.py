@@ -169,17 +169,23 @@ def test_the_audit_log_is_read_page_by_page_newest_first(browser: Any, server: S
     with guarded_page(browser, "admin-audit") as (page, _):
         _sign_in(page, server, admin_key)
         _ready(page)
-        total = server.store.list_audit(limit=1).total  # the fillers and the page's own listings
-        assert total >= 42
         assert "first-admin-key.txt" in page.inner_text("[data-testid=first-key-note]")  # replace it
         first = _audit_actions(page)
         assert len(first) == 25 and first.index("filler_39") < first.index("filler_38")  # newest first
-        assert page.inner_text("[data-testid=audit-count]") == f"Entries 1–25 of {total}, newest first."
+        # the page's own listings (keys, links) are audited too and may land after its audit read,
+        # so its count lies between the fillers plus its first listing and what the store holds now
+        count = page.inner_text("[data-testid=audit-count]")
+        match = re.fullmatch(r"Entries 1–25 of (\d+), newest first\.", count)
+        assert match is not None, count
+        assert 41 <= int(match.group(1)) <= server.store.list_audit(limit=1).total, count
         assert page.is_disabled("[data-testid=audit-newer]")
         page.click("[data-testid=audit-older]")
         page.wait_for_selector("[data-testid=audit-count]:has-text('Entries 26–')", timeout=TIMEOUT_MS)
         second = _audit_actions(page)
-        assert len(second) == total - 25 and not set(second) & set(first)
+        later = page.inner_text("[data-testid=audit-count]")
+        match = re.fullmatch(r"Entries 26–\d+ of (\d+), newest first\.", later)
+        assert match is not None, later
+        assert len(second) == int(match.group(1)) - 25 and "filler_39" not in second, later
         assert second[-1] == "filler_00" and page.is_disabled("[data-testid=audit-older]")
         page.click("[data-testid=audit-newer]")
         page.wait_for_selector("[data-testid=audit-count]:has-text('Entries 1–25')", timeout=TIMEOUT_MS)
