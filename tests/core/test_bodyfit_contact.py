@@ -28,6 +28,7 @@ from core.bodyfit.contact import (
 from core.bodyfit.kinematics import Kinematics, rotvec_to_matrix
 from core.bodyfit.skeleton import CAM_FROM_REST, MARKERS
 from core.bodyfit.solver import Camera
+from tests.core.fit_checks import angle_mae
 from tests.core.test_bodyfit import (
     _CH,
     CHANNELS,
@@ -121,9 +122,7 @@ def offline_error(motion: str, view_deg: float, seed: int, with_contact: bool) -
     vis = _visibility()
     obs = [observation(img, wld, vis, (W, H)) for img, wld in zip(images, worlds, strict=True)]
     fits = fit_sequence(t, obs, contact=ContactSettings() if with_contact else None)
-    got = _angles_through_table(np.stack([f.R for f in fits]), np.stack([f.root for f in fits]), t)
-    skip = int(FPS)
-    return np.asarray(np.nanmean(np.abs(got[skip:] - truth[skip:]), axis=0))
+    return angle_mae(fits, truth, t, int(FPS), _angles_through_table)
 
 
 def test_on_a_grounded_squat_at_30_degrees_contact_brings_knee_and_hip_within_5_degrees() -> None:

@@ -14,7 +14,8 @@ import pytest
 
 from core.bodyfit import BodyShape
 from core.bodyfit.kinematics import Kinematics, rotvec_to_matrix
-from core.bodyfit.skeleton import CAM_FROM_REST, DOFS, MARKERS, N_DOF, TRUNK_TO_LEG, estimate_shape, hip_drop
+from core.bodyfit.skeleton import CAM_FROM_REST, DOFS, MARKERS, TRUNK_TO_LEG, estimate_shape, hip_drop
+from tests.core.fit_checks import assert_jacobian_matches_finite_differences
 
 SHAPE = BodyShape(hip_width=0.20, trunk=0.50, shoulder_width=0.36, thigh=0.45, shank=0.42,
                   heel_back=0.05, heel_down=0.07, foot=0.22, upper_arm=0.30, forearm=0.27)
@@ -67,10 +68,4 @@ def test_the_analytic_jacobian_matches_finite_differences_with_a_drop() -> None:
     hips = [m for m, (lm, _, _) in enumerate(MARKERS) if lm in (23, 24)]
     flex = [6 + k for k, d in enumerate(DOFS) if d.channel.startswith("hip_flexion")]
     assert np.abs(base.J[hips][:, :, flex]).max() > 0.01  # the thighs move their hip landmarks
-    eps = 1e-6
-    for k in range(N_DOF):
-        d = np.zeros(N_DOF)
-        d[k] = eps
-        moved = kin.pose(rotvec_to_matrix(d[:3]) @ R0, t0 + d[3:6], q0 + d[6:])
-        np.testing.assert_allclose((moved.markers - base.markers) / eps, base.J[:, :, k], atol=1e-4,
-                                   err_msg=f"pose-vector entry {k}")
+    assert_jacobian_matches_finite_differences(kin, R0, t0, q0)

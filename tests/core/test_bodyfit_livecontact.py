@@ -12,6 +12,7 @@ from core.bodyfit.contact import DEFAULT_CONTACT, ContactSettings
 from core.bodyfit.livecontact import LiveContact
 from core.bodyfit.skeleton import MARKERS
 from core.bodyfit.solver import Camera
+from tests.core.fit_checks import angle_mae
 from tests.core.test_bodyfit import FPS, LEGS, SEEDS, H, W, _angles_through_table, _visibility
 from tests.core.test_bodyfit_contact import _HEELS, UP, grounded
 
@@ -24,9 +25,7 @@ def live_error(motion: str, view_deg: float, seed: int, ground: bool) -> np.ndar
     fits = [fitter.fit(float(ti), observation(img, wld, vis, (W, H)))
             for ti, img, wld in zip(t, images, worlds, strict=True)]
     assert all(f.valid for f in fits[1:]), "a frame was lost"
-    got = _angles_through_table(np.stack([f.R for f in fits]), np.stack([f.root for f in fits]), t)
-    skip = int(FPS)
-    return np.asarray(np.nanmean(np.abs(got[skip:] - truth[skip:]), axis=0))
+    return angle_mae(fits, truth, t, int(FPS), _angles_through_table)
 
 
 def test_on_a_grounded_squat_at_60_degrees_live_contact_improves_knee_and_hip() -> None:
