@@ -8,21 +8,27 @@ batch of ingest streams), one event-loop turn between bursts, until Redis has an
 
 - ``pipeline``: the loop ``RedisBus`` had before ``service/server/bus/publisher.py`` (each batch
   one ``pipeline(transaction=False)`` of ``PUBLISH``, the next batch only after its replies);
-- ``publisher``: ``Publisher`` (written as they come, the replies read by a task of their own).
+- ``replies``: ``Publisher(replies_off=False)`` (written as they come, the replies read by a task
+  of their own: the publisher before ``CLIENT REPLY OFF``);
+- ``publisher``: ``Publisher`` as ``RedisBus`` runs it (``CLIENT REPLY OFF``, a ``PING`` every
+  ``ping_s``, here 0.05 s so that the run sees some; the run ends once a ``PING`` written after
+  the last frame is answered).
 
 Reported: CPU (``time.process_time``, this process) per frame and the wall time of the run.
 
 ``--relay``: instead, the other end of the hop: CPU (``time.thread_time`` of the event loop's
-thread) per message of the read loop ``RedisBus._relay_loop`` runs (``PubSub.get_message``, one
-call a message), subscribed to 50 channels while a thread publishes ``--frames`` messages of 300
-bytes in pipelines of 500, once with redis-py's pure-Python parser and once with hiredis's
-(``parser_class``; skipped when ``hiredis`` is not installed), alternately ``--repeat`` times.
+thread) per message of a subscriber on 50 channels while a thread publishes ``--frames`` messages
+of 300 bytes in pipelines of 500, alternately ``--repeat`` times: ``get_message`` (redis-py's
+``PubSub.get_message``, one call a message, the relay before; hiredis parser) and ``bus`` (the
+read loop of ``RedisBus._relay``: the socket read as it comes and parsed by hiredis, each frame
+delivered to a ``Broadcaster`` without viewers).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import os
 import shutil
 import socket
@@ -30,15 +36,15 @@ import subprocess
 import sys
 import time
 from collections import deque
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import redis
 import redis.asyncio as aioredis
-from redis._parsers import _AsyncHiredisParser, _AsyncRESP2Parser
+from redis._parsers import _AsyncHiredisParser
 from redis.asyncio.retry import Retry
 from redis.backoff import NoBackoff
-from redis.utils import HIREDIS_AVAILABLE
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -89,18 +95,21 @@ async def pipeline(url: str, frames: int, burst: int) -> tuple[float, float]:
     return result
 
 
-async def publisher(url: str, frames: int, burst: int) -> tuple[float, float]:
+async def publisher(url: str, frames: int, burst: int, *, replies_off: bool = True) -> tuple[float, float]:
     c = client(url)
     pub = Publisher(on_failed=lambda exc: print(f"publisher: {exc}", file=sys.stderr),
-                    on_recovered=lambda: None)
+                    on_recovered=lambda: None, replies_off=replies_off, ping_s=0.05)
     task = asyncio.create_task(pub.run(c))
     await c.ping()
+    while pub._writer is None:  # connected, replies switched off
+        await asyncio.sleep(0.01)
     t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(0, frames, burst):
         for _ in range(burst):
             pub.send(CHANNEL, MESSAGE)
         await asyncio.sleep(0)
-    while pub.published < frames or pub.unanswered:
+    pings = pub.pings
+    while pub.published < frames or pub.unanswered or (pub.quiet and pub.pings < pings + 2):
         await asyncio.sleep(0.001)
     result = (time.process_time() - c0) / frames, time.perf_counter() - t0
     task.cancel()
@@ -109,11 +118,11 @@ async def publisher(url: str, frames: int, burst: int) -> tuple[float, float]:
 
 
 async def relay(url: str, frames: int, parser: type[Any]) -> tuple[float, float]:
-    """CPU per message of the relay's read loop with reply parser ``parser``."""
+    """CPU per message of the relay's read loop before (``get_message``) with reply parser ``parser``."""
     c = aioredis.Redis.from_url(url, socket_timeout=2.0, socket_connect_timeout=2.0, health_check_interval=5,
                                 parser_class=parser)
     sub = c.pubsub(ignore_subscribe_messages=True)
-    channels = [f"{CHANNEL}:{i}" for i in range(50)]
+    channels = [f"{CHANNEL}:frames:{i}" for i in range(50)]
     await sub.subscribe(*channels)
     sync = redis.Redis.from_url(url, socket_timeout=10.0)
 
@@ -139,6 +148,47 @@ async def relay(url: str, frames: int, parser: type[Any]) -> tuple[float, float]
     return result
 
 
+async def bus_relay(url: str, frames: int) -> tuple[float, float]:
+    """CPU per message of ``RedisBus._relay``'s read loop (the relay now)."""
+    from service.server.broadcast import Broadcaster
+    from service.server.bus.base import Watched
+    from service.server.bus.redis_bus import RedisBus
+
+    bus = RedisBus(url, prefix=f"{CHANNEL}:", replica="bench")
+    bus._client = c = client(url)
+    bus._relays = {str(i): Watched(id=str(i), owner=None, hello=None, broadcaster=Broadcaster())
+                   for i in range(50)}
+    channels = [bus.channel(str(i)) for i in range(50)]
+    conn = c.connection_pool.make_connection()
+    await conn.connect()
+    task = asyncio.create_task(bus._relay(conn))
+    sync = redis.Redis.from_url(url, socket_timeout=10.0)
+    while sum(n for _, n in sync.pubsub_numsub(*channels)) < 50:
+        await asyncio.sleep(0.01)
+
+    def publish() -> None:
+        for start in range(0, frames, 500):
+            pipe = sync.pipeline(transaction=False)
+            for j in range(start, min(start + 500, frames)):
+                pipe.publish(channels[j % 50], MESSAGE)
+            pipe.execute()
+
+    t0, c0 = time.perf_counter(), time.thread_time()
+    publisher_done = asyncio.get_running_loop().run_in_executor(None, publish)
+    while bus.relayed < frames:
+        await asyncio.sleep(0.001)
+    result = (time.thread_time() - c0) / frames, time.perf_counter() - t0
+    await publisher_done
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task
+    await conn.disconnect(nowait=True)
+    sync.close()
+    await c.aclose()
+    await bus.close()
+    return result
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=30_000)
@@ -161,19 +211,17 @@ def main() -> None:
                     break
             time.sleep(0.1)
         if args.relay:
-            parsers: list[tuple[str, type[Any]]] = [("python", _AsyncRESP2Parser)]
-            if HIREDIS_AVAILABLE:
-                parsers.append(("hiredis", _AsyncHiredisParser))
-            else:
-                print("hiredis is not installed: the pure-Python parser alone", flush=True)
             for _ in range(args.repeat):
-                for name, parser in parsers:
-                    cpu, wall = uvloop.run(relay(url, args.frames, parser))
-                    print(f"relay, {name:7s} parser: {cpu * 1e6:5.1f} us CPU per message, {wall:.2f} s for "
+                for name, run in (("get_message", lambda: relay(url, args.frames, _AsyncHiredisParser)),
+                                  ("bus", lambda: bus_relay(url, args.frames))):
+                    cpu, wall = uvloop.run(run())
+                    print(f"relay, {name:11s}: {cpu * 1e6:5.1f} us CPU per message, {wall:.2f} s for "
                           f"{args.frames} messages; load average {os.getloadavg()[0]:.1f}", flush=True)
             return
+        variants = (("pipeline", pipeline), ("replies", partial(publisher, replies_off=False)),
+                    ("publisher", publisher))
         for _ in range(args.repeat):
-            for name, variant in (("pipeline", pipeline), ("publisher", publisher)):
+            for name, variant in variants:
                 cpu, wall = uvloop.run(variant(url, args.frames, args.burst))
                 print(f"{name:9s}: {cpu * 1e6:5.1f} us CPU per frame, bursts of {args.burst}, "
                       f"{wall:.2f} s for {args.frames} frames; load average {os.getloadavg()[0]:.1f}",

@@ -1,21 +1,30 @@
 """``Publisher`` (service/server/bus/publisher.py) against a throwaway ``redis-server``: a message
 sent while the connection is up is written by ``send`` itself (no task, no loop turn), the
 messages queued while Redis reads nothing are written after the direct ones, in order, and a
-Redis that stops answering ends the connection: what was queued is a gap, then frames again."""
+Redis that stops answering ends the connection: what was queued is a gap, then frames again.
+The publisher runs with replies off (a PING for liveness, a refused PUBLISH seen at connect); the
+relay (``RedisBus._relay_loop``) reads its subscription itself, notices a silent Redis by a PING
+and closes its connection when nothing is wanted."""
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import os
 import signal
 import socket
 from collections.abc import Awaitable, Callable
 
+import pytest
 import redis.asyncio as aioredis
 from redis.asyncio.retry import Retry
 from redis.backoff import NoBackoff
 
+from service.server.broadcast import Broadcaster
+from service.server.bus import redis_bus
+from service.server.bus.base import Watched
+from service.server.bus.codec import FRAME
 from service.server.bus.publisher import Publisher
 from tests.redis_fixtures import throwaway_redis
 from tests.service.serving import free_port
@@ -149,5 +158,112 @@ def test_a_redis_that_stops_answering_is_a_gap_then_messages_again() -> None:
         await reader
         task.cancel()
         await client.aclose()
+
+    _run(test)
+
+
+def test_replies_are_off_with_a_ping_for_liveness_and_a_refused_publish_is_seen() -> None:
+    async def test(url: str, pid: int) -> None:
+        admin = _client(url)
+        await admin.execute_command("ACL", "SETUSER", "nopub", "on", ">pw", "~*", "resetchannels", "&other:*",
+                                    "+@all")
+        await admin.execute_command("ACL", "SETUSER", "noclient", "on", ">pw", "~*", "allchannels", "+@all",
+                                    "-client")
+        host = url.removeprefix("redis://")
+        ready, stop, got = asyncio.Event(), asyncio.Event(), []
+        reader = asyncio.create_task(_received(url, ready, got, stop))
+        await ready.wait()
+        # replies off: no reply per message, a PING every ping_s answered
+        client = _client(url)
+        pub = Publisher(on_failed=lambda exc: None, on_recovered=lambda: None, ping_s=0.05,
+                        check_channel=CHANNEL)
+        task = asyncio.create_task(pub.run(client))
+        await _until(_connected(pub), "the publisher writes directly")
+        assert pub.quiet
+        for i in range(100):
+            pub.send(CHANNEL, b"q%03d" % i)
+        assert pub.unanswered == 0
+        pings = pub.pings
+        await _until(lambda: pub.pings >= pings + 3, "pings answered")
+        await _until(lambda: len([m for m in got if m.startswith(b"q")]) == 100, "every message received")
+        assert [m for m in got if m.startswith(b"q")] == [b"q%03d" % i for i in range(100)]
+        assert b"" in got  # the connection's check: an empty message on check_channel
+        task.cancel()
+        # an ACL that refuses the channel: the check fails every connection, nothing is written directly
+        failed: list[BaseException] = []
+        refused_client = _client(f"redis://nopub:pw@{host}")
+        refused = Publisher(on_failed=failed.append, on_recovered=lambda: None, retry_s=0.05,
+                            check_channel=CHANNEL)
+        task = asyncio.create_task(refused.run(refused_client))
+        await _until(lambda: len(failed) >= 2, "the refused check ends each connection")
+        assert all("permission" in str(exc).lower() or "NOPERM" in str(exc) for exc in failed), failed
+        refused.send(CHANNEL, b"never")
+        assert refused.direct == 0
+        task.cancel()
+        # an ACL that refuses CLIENT: replies stay on and are read
+        loud_client = _client(f"redis://noclient:pw@{host}")
+        loud = Publisher(on_failed=lambda exc: None, on_recovered=lambda: None, check_channel=CHANNEL)
+        task = asyncio.create_task(loud.run(loud_client))
+        await _until(_connected(loud), "the publisher writes directly, replies on")
+        assert not loud.quiet
+        for i in range(20):
+            loud.send(CHANNEL, b"l%03d" % i)
+        await _until(lambda: loud.unanswered == 0, "every reply read")
+        await _until(lambda: len([m for m in got if m.startswith(b"l")]) == 20, "every message received")
+        assert b"never" not in got
+        task.cancel()
+        stop.set()
+        await reader
+        for c in (admin, client, refused_client, loud_client):
+            await c.aclose()
+
+    _run(test)
+
+
+def test_the_relay_reads_its_subscription_pings_a_silent_redis_and_lets_go_when_unwanted(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(redis_bus, "_HEALTH_S", 0.2)  # a PING after 0.2 s of silence, not 5 s
+    monkeypatch.setattr(redis_bus, "_WATCH_S", 0.05)
+
+    async def test(url: str, pid: int) -> None:
+        bus = redis_bus.RedisBus(url, prefix="jt-relay:", replica="here")
+        bus._client = client = _client(url, socket_timeout=0.5)
+        watched = Watched(id="s", owner=None, hello=None, broadcaster=Broadcaster())
+        bus._relays = {"s": watched}
+        task = asyncio.create_task(bus._relay_loop())
+        admin = _client(url)
+
+        async def subscribers() -> int:
+            return int(dict(await admin.pubsub_numsub(bus.channel("s")))[bus.channel("s").encode()])
+
+        deadline = asyncio.get_running_loop().time() + 30
+        while await subscribers() < 1:
+            assert asyncio.get_running_loop().time() < deadline, "the relay never subscribed"
+            await asyncio.sleep(0.01)
+        for i in range(300):  # many at once: several messages a read
+            await admin.publish(bus.channel("s"), FRAME + b"%04d" % i)
+        await admin.publish(bus.channel("other"), FRAME + b"not relayed")
+        await _until(lambda: watched.frames_in == 300, "every frame relayed")
+        assert bus.relayed == 300 and "relay" not in bus._down
+        os.kill(pid, signal.SIGSTOP)  # silent: only the PING can tell
+        await _until(lambda: "relay" in bus._down, "a PING unanswered ends the connection", timeout=10)
+        os.kill(pid, signal.SIGCONT)
+        await _until(lambda: "relay" not in bus._down, "subscribed again", timeout=30)
+        while await subscribers() < 1:
+            await asyncio.sleep(0.01)
+        await admin.publish(bus.channel("s"), FRAME + b"after")
+        await _until(lambda: watched.frames_in == 301, "frames again")
+        bus._relays.clear()  # nothing wanted: the subscriber connection closes
+        bus._resubscribe.set()
+        deadline = asyncio.get_running_loop().time() + 30
+        while await subscribers() > 0:
+            assert asyncio.get_running_loop().time() < deadline, "still subscribed with nothing wanted"
+            await asyncio.sleep(0.01)
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        for c in (client, admin):
+            await c.aclose()
+        bus._tickets.client.close()
 
     _run(test)

@@ -6,9 +6,19 @@ viewer: a frame waits for no task. (It used to be queued for a writer task woken
 which then wrote through redis-py's ``send_packed_command``, whose ``asyncio.wait_for`` makes a
 task per write on Python 3.11: three trips through the event loop's ready queue per batch, each
 as long as everything else the replica's loop had to do, which was most of what the hop added
-on a busy replica; see docs/scaling.md.) A task of its own reads the replies (the number of
-receivers, ignored) and is the liveness check: a reply that takes ``socket_timeout`` (the
-client's, 2 s in ``RedisBus``), an error reply or a closed connection ends the connection.
+on a busy replica; see docs/scaling.md.)
+
+The connection runs with ``CLIENT REPLY OFF``: Redis writes no reply per ``PUBLISH`` (the number
+of receivers, which nobody needs), so neither Redis nor this replica wakes for one. Liveness is a
+task of its own instead: every ``ping_s`` it writes ``CLIENT REPLY ON``, ``PING``, ``CLIENT REPLY
+OFF`` in one write (no ``PUBLISH`` can come between, the loop is single-threaded) and reads the
+two replies; one that takes ``socket_timeout`` (the client's, 2 s in ``RedisBus``), an error
+reply or a closed connection ends the connection, so a dead Redis is noticed within ``ping_s``
+plus ``socket_timeout``. With replies off an error reply to a ``PUBLISH`` (an ACL that refuses
+the command or the channel) would go unseen, so each connection first publishes an empty message
+on ``check_channel`` with replies on and fails like an outage when that is refused. A Redis or
+ACL that refuses ``CLIENT REPLY`` itself leaves replies on: a task then reads every reply, as
+before (``replies_off=False`` asks for that).
 
 Messages go to the outbox instead while there is no connection, or while the socket's write
 buffer holds more than ``WRITE_BUFFER_MAX`` bytes (Redis reads slower than the replica writes);
@@ -34,6 +44,7 @@ __all__ = ["OUTBOX_MAX", "WRITE_BUFFER_MAX", "Publisher"]
 
 OUTBOX_MAX = 20_000  # messages waiting for Redis (all streams); the oldest go first when it is full
 BATCH = 500  # messages per write at most
+PING_S = 1.0  # with replies off, Redis is asked for a PONG this often (the liveness check)
 RETRY_S = 0.5  # after a failure, the next connection is tried this much later
 WRITE_BUFFER_MAX = 256 * 1024  # bytes in the socket's user-space buffer before messages queue instead
 
@@ -43,11 +54,15 @@ class Publisher:
 
     def __init__(self, *, on_failed: Callable[[BaseException], None], on_recovered: Callable[[], None],
                  outbox_max: int = OUTBOX_MAX, retry_s: float = RETRY_S,
-                 write_buffer_max: int = WRITE_BUFFER_MAX) -> None:
+                 write_buffer_max: int = WRITE_BUFFER_MAX, ping_s: float = PING_S,
+                 check_channel: str | None = None, replies_off: bool = True) -> None:
         self.outbox: deque[tuple[str, bytes]] = deque(maxlen=outbox_max)
         self.on_failed, self.on_recovered = on_failed, on_recovered
         self.retry_s = retry_s
         self.write_buffer_max = write_buffer_max
+        self.ping_s, self.check_channel, self.replies_off = ping_s, check_channel, replies_off
+        self.quiet = False  # the current connection runs with CLIENT REPLY OFF
+        self.pings = 0  # liveness checks answered
         self.published = self.dropped = 0
         self.direct = 0  # of ``published``: written by ``send`` itself
         self._conn: AbstractConnection | None = None  # the connection ``send`` may write to
@@ -78,9 +93,10 @@ class Publisher:
         self._wake.set()
 
     def _written(self, n: int) -> None:
-        self._unanswered += n
-        self._replies_due.set()
         self.published += n
+        if not self.quiet:
+            self._unanswered += n
+            self._replies_due.set()
 
     async def run(self, client: aioredis.Redis) -> None:
         """Write to Redis for ever (cancel the task to stop), on connections made from
@@ -97,7 +113,7 @@ class Publisher:
                 await asyncio.sleep(self.retry_s)
             finally:
                 self._conn = self._writer = None
-                self._unanswered = 0
+                self._unanswered, self.quiet = 0, False
                 with contextlib.suppress(Exception):
                     await conn.disconnect(nowait=True)
 
@@ -107,7 +123,9 @@ class Publisher:
             raise redis.ConnectionError("connected without a stream")
         # drain() waits while the buffer is above this, until it is down to a quarter of it
         writer.transport.set_write_buffer_limits(high=self.write_buffer_max)
-        reader = asyncio.create_task(self._read_replies(conn), name="redis publish replies")
+        self.quiet = await self._handshake(conn, writer)
+        check = self._keepalive(conn, writer) if self.quiet else self._read_replies(conn)
+        reader = asyncio.create_task(check, name="redis publish liveness")
         self.on_recovered()
         try:
             while True:
@@ -135,6 +153,43 @@ class Publisher:
             reader.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await reader
+
+    async def _handshake(self, conn: AbstractConnection, writer: asyncio.StreamWriter) -> bool:
+        """Check that ``PUBLISH`` is allowed (with replies on) and turn replies off where Redis
+        lets this client; True when they are off."""
+        commands: list[tuple[str, ...]] = []
+        if self.check_channel is not None:
+            commands.append(("PUBLISH", self.check_channel, ""))
+        if self.replies_off:
+            commands.append(("CLIENT", "REPLY", "ON"))  # +OK, or an error where CLIENT is refused
+        if not commands:
+            return False
+        writer.writelines(conn.pack_commands(commands))
+        if self.check_channel is not None:
+            await conn.read_response()  # raises ResponseError (a RedisError) when refused
+        if not self.replies_off:
+            return False
+        try:
+            await conn.read_response()
+        except redis.ResponseError:
+            return False  # replies stay on, each one read by _read_replies
+        writer.writelines(conn.pack_command("CLIENT", "REPLY", "OFF"))  # no reply to it
+        return True
+
+    async def _keepalive(self, conn: AbstractConnection, writer: asyncio.StreamWriter) -> None:
+        ping = b"".join(conn.pack_commands([("CLIENT", "REPLY", "ON"), ("PING",),
+                                            ("CLIENT", "REPLY", "OFF")]))
+        try:
+            while True:
+                await asyncio.sleep(self.ping_s)
+                if writer.transport.is_closing():
+                    raise redis.ConnectionError("the connection closed")
+                writer.write(ping)  # one write: no PUBLISH between, so exactly these two replies
+                await conn.read_response()  # +OK; raises on the socket timeout, an error, a closed socket
+                await conn.read_response()  # +PONG
+                self.pings += 1
+        finally:
+            self._wake.set()  # the writer notices
 
     async def _read_replies(self, conn: AbstractConnection) -> None:
         try:

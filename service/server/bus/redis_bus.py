@@ -27,8 +27,10 @@ import logging
 import time
 from typing import TYPE_CHECKING, Any
 
+import hiredis
 import redis
 import redis.asyncio as aioredis
+from redis.asyncio.connection import AbstractConnection
 from redis.asyncio.retry import Retry as AsyncRetry
 from redis.backoff import NoBackoff
 from redis.retry import Retry
@@ -54,8 +56,8 @@ log = logging.getLogger("jointangles")
 
 REGISTRY_TTL_S = 5.0  # a registry entry lives this long without a heartbeat
 HEARTBEAT_S = 1.5  # how often a replica rewrites its entries
-_BATCH = 500  # messages the relay delivers before it looks at its wanted channels again
-_POLL_S = 0.05  # the subscriber looks at its wanted channels at least this often
+_WATCH_S = 0.5  # the subscriber connection's liveness is looked at this often
+_HEALTH_S = 5.0  # a PING on the subscriber connection after this long without a word from Redis
 _TIMEOUT_S = 2.0  # socket and connect timeout of every Redis call
 
 
@@ -103,11 +105,14 @@ class RedisBus:
         self._relays: dict[str, Watched] = {}  # remote streams with viewers here, by shared id
         self._missing_since: dict[str, float] = {}
         self._publisher = Publisher(on_failed=lambda exc: self._failed("publish", exc),
-                                    on_recovered=lambda: self._recovered("publish"))
+                                    on_recovered=lambda: self._recovered("publish"),
+                                    check_channel=self.channel(".publish-check"))
         self._beat, self._resubscribe = asyncio.Event(), asyncio.Event()
         self._tasks: list[asyncio.Task[None]] = []
         self._down: dict[str, str] = {}  # part (publish, registry, relay) -> what failed
         self.relayed = 0
+        self._relay_rx = 0.0  # loop time of the subscriber connection's last read
+        self._relay_answered = False  # the current subscriber connection has had a reply
 
     # -- the StreamBus interface ---------------------------------------------------------------
 
@@ -325,54 +330,112 @@ class RedisBus:
     # -- relaying --------------------------------------------------------------------------------
 
     async def _relay_loop(self) -> None:
-        """Keep one subscription to the channels of the relayed streams and deliver their messages."""
+        """Keep one subscriber connection, subscribed to the channels of the relayed streams, while
+        there are any, and deliver their messages; a new one after a failure, with a backoff."""
         assert self._client is not None
-        pubsub: Any = None
-        subscribed: set[str] = set()
         backoff = 0.2
         while True:
-            try:
-                wanted = {self.channel(s) for s in self._relays}
-                if not wanted:
-                    if pubsub is not None:
-                        await pubsub.aclose()
-                        pubsub, subscribed = None, set()
-                    self._resubscribe.clear()
-                    with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(self._resubscribe.wait(), timeout=1.0)
-                    continue
-                if pubsub is None:
-                    pubsub, subscribed = self._client.pubsub(ignore_subscribe_messages=True), set()
-                if wanted - subscribed:
-                    await pubsub.subscribe(*(wanted - subscribed))
-                if subscribed - wanted:
-                    await pubsub.unsubscribe(*(subscribed - wanted))
-                subscribed = wanted
+            if not self._relays:
                 self._resubscribe.clear()
-                for _ in range(_BATCH):  # then look at the wanted channels again
-                    message = await pubsub.get_message(ignore_subscribe_messages=True, timeout=_POLL_S)
-                    if message is None or self._resubscribe.is_set():
-                        if message is not None:
-                            self._deliver(message)
-                        break
-                    self._deliver(message)
-                self._recovered("relay")
-                backoff = 0.2
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._resubscribe.wait(), timeout=1.0)
+                continue
+            conn: AbstractConnection = self._client.connection_pool.make_connection()  # type: ignore[no-untyped-call]
+            self._relay_answered = False
+            try:
+                await conn.connect()  # type: ignore[no-untyped-call]
+                await self._relay(conn)
             except (redis.RedisError, OSError) as exc:
                 self._failed("relay", exc)
-                if pubsub is not None:
-                    with contextlib.suppress(Exception):
-                        await pubsub.aclose()
-                pubsub, subscribed = None, set()
+                backoff = 0.2 if self._relay_answered else min(backoff * 2, 2.0)
                 await asyncio.sleep(backoff)
-                backoff = min(backoff * 2, 2.0)
+            finally:
+                with contextlib.suppress(Exception):
+                    await conn.disconnect(nowait=True)
 
-    def _deliver(self, message: dict[str, Any]) -> None:
-        if message.get("type") != "message":
-            return
-        channel = message["channel"].decode() if isinstance(message["channel"], bytes) else message["channel"]
-        watched = self._relays.get(channel[len(self.channel("")):])
-        data = message["data"]
+    async def _relay(self, conn: AbstractConnection) -> None:
+        """Read ``conn`` and deliver what it brings until nothing is wanted any more. The socket is
+        read as it comes (one read for whatever has arrived) and parsed by hiredis, many messages a
+        read when B is behind: no per-message timeout, task or parser call of redis-py's
+        ``PubSub.get_message``. Subscriptions and liveness are ``_relay_watch``'s."""
+        reader, writer = conn._reader, conn._writer  # set by connect()
+        if reader is None or writer is None:
+            raise redis.ConnectionError("connected without a stream")
+        loop = asyncio.get_running_loop()
+        self._relay_rx = loop.time()
+        watch = asyncio.create_task(self._relay_watch(conn, writer), name="redis relay watch")
+        parser = hiredis.Reader()
+        try:
+            while True:
+                try:
+                    data = await reader.read(1 << 16)
+                except (ConnectionError, OSError) as exc:
+                    if watch.done():
+                        break
+                    raise redis.ConnectionError(f"reading the subscription: {exc}") from exc
+                if not data:
+                    if watch.done():
+                        break
+                    raise redis.ConnectionError("Redis closed the subscriber connection")
+                self._relay_rx = loop.time()
+                parser.feed(data)
+                try:
+                    while (reply := parser.gets()) is not False:
+                        self._on_reply(reply)
+                except hiredis.ProtocolError as exc:
+                    raise redis.ConnectionError(f"unreadable reply: {exc}") from exc
+            watch.result()  # its error, or None: nothing is wanted any more
+        finally:
+            watch.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await watch
+
+    async def _relay_watch(self, conn: AbstractConnection, writer: asyncio.StreamWriter) -> None:
+        """Subscribe to the wanted channels as they change, PING after ``health_s`` without a
+        word from Redis and end the connection when the answer takes ``socket_timeout`` (or when
+        nothing is wanted any more: then without an error)."""
+        loop = asyncio.get_running_loop()
+        subscribed: set[str] = set()
+        pinged: float | None = None
+        timeout = conn.socket_timeout or _TIMEOUT_S
+        try:
+            while True:
+                wanted = {self.channel(s) for s in self._relays}
+                if not wanted:
+                    return
+                if wanted - subscribed:
+                    writer.writelines(conn.pack_command("SUBSCRIBE", *sorted(wanted - subscribed)))
+                if subscribed - wanted:
+                    writer.writelines(conn.pack_command("UNSUBSCRIBE", *sorted(subscribed - wanted)))
+                subscribed = wanted
+                self._resubscribe.clear()
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(_WATCH_S):
+                        await self._resubscribe.wait()
+                now = loop.time()
+                if pinged is not None and self._relay_rx >= pinged:
+                    pinged = None  # answered (or anything else came, which shows it is alive)
+                if pinged is not None and now - pinged > timeout:
+                    raise redis.TimeoutError(f"no answer to PING within {timeout} s")
+                if pinged is None and now - self._relay_rx > _HEALTH_S:
+                    writer.writelines(conn.pack_command("PING"))
+                    pinged = now
+        finally:
+            writer.transport.abort()  # the reader wakes and sees this task done
+
+    def _on_reply(self, reply: Any) -> None:
+        """One reply on the subscriber connection: a message, a (un)subscribe confirmation, a pong."""
+        if isinstance(reply, hiredis.ReplyError):
+            raise redis.ResponseError(str(reply))
+        if not self._relay_answered:
+            self._relay_answered = True
+            self._recovered("relay")
+        if isinstance(reply, list) and len(reply) == 3 and reply[0] == b"message":
+            self._deliver(reply[1], reply[2])
+
+    def _deliver(self, channel: bytes | str, data: Any) -> None:
+        name = channel.decode() if isinstance(channel, bytes) else channel
+        watched = self._relays.get(name[len(self.channel("")):])
         if watched is None or not isinstance(data, bytes) or not data:
             return
         tag, body = data[:1], data[1:]
