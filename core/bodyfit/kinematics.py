@@ -135,8 +135,11 @@ class Kinematics:
             R[level] = B @ Ry[level]
             origin[level] = origin[parents] + np.einsum("nij,nj->ni", RP, self._offsets[level])
             seg_axes[level, 0], seg_axes[level, 1], seg_axes[level, 2] = RP[:, :, 2], A[:, :, 0], B[:, :, 1]
-        axes = np.empty((N_DOF, 3))
-        centres = np.empty((N_DOF, 3))
+        # zeros, not empty: the translation DOFs' rows (3:6) are not set, and uninitialised memory
+        # there overflowed in the cross products below (a RuntimeWarning now and then) before
+        # ``J[:, :, 3:6]`` replaced them
+        axes = np.zeros((N_DOF, 3))
+        centres = np.zeros((N_DOF, 3))
         axes[:3] = _EYE
         centres[:3] = t_root
         axes[6:] = seg_axes[self._dof_segment, self._dof_slot]
