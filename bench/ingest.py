@@ -25,7 +25,8 @@ both processes), and the server echoes it in the angle frame, so send -> angle l
 receive ``time.monotonic()`` minus ``t``, taken in the protocol's ``data_received``. Delivered:
 the fraction of frames sent inside the window (by admitted patients) whose angle frame came back
 (within 2 s after the window). Admitted: patients answered ``ready``; refused: closed before or
-after it (the close codes are counted). Skipped: the server's own count of frames it did not
+after it (the close codes are counted; the last three refusals' reasons are printed with their
+figures). Skipped: the server's own count of frames it did not
 process (``skipped`` in the acks; 0 where the server does not report it). CPU: utime + stime from
 /proc over the window as a fraction of one core: the server process (all threads), its children
 (the replay worker), the load process. ``ms/frame``: the server's CPU over the window less its
@@ -362,6 +363,7 @@ async def load(spec: dict[str, Any]) -> dict[str, Any]:
     patients: list[Patient] = []
     admitted: list[tuple[int, Patient]] = []  # (clip offset, patient)
     refused: Counter[str] = Counter()
+    reasons: list[str] = []  # the refused patients' last reasons, figures kept
     period = 1.0 / RATE_HZ
     stop = asyncio.Event()
 
@@ -381,6 +383,7 @@ async def load(spec: dict[str, Any]) -> dict[str, Any]:
                     backoff = min(5.0, 2 * backoff)
                     continue
                 refused[re.sub(r"\d+", "N", f"{p.close_code}: {p.close_reason or exc}")[:100]] += 1
+                reasons.append(f"{p.close_reason or exc}")
                 return
             admitted.append(((i * 37) % frames, p))
             return
@@ -456,7 +459,8 @@ async def load(spec: dict[str, Any]) -> dict[str, Any]:
         if p.transport is not None:
             p.transport.close()
     return {"patients": n, "fit": fit, "admitted": len(admitted), "refused": dict(refused),
-            "closed_after_ready": dict(closed_later), "sent": sent, "answered": answered,
+            "refused_last": reasons[-3:], "closed_after_ready": dict(closed_later), "sent": sent,
+            "answered": answered,
             "delivered": answered / sent if sent else float("nan"),
             "p50": float(np.percentile(all_lat, 50)) if all_lat.size else float("nan"),
             "p99": float(np.percentile(all_lat, 99)) if all_lat.size else float("nan"),
@@ -598,6 +602,8 @@ def main() -> None:
                           f"{r['frames_per_batch']:.1f} frames a batch")
                 if r["refused"] or r["closed_after_ready"]:
                     print(f"        refused: {r['refused']}  closed after ready: {r['closed_after_ready']}")
+                for reason in r.get("refused_last", []):
+                    print(f"        last refused: {reason}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
 

@@ -236,36 +236,72 @@ def test_without_headroom_a_new_stream_is_refused_at_capacity_and_the_first_keep
 
 # -- units ------------------------------------------------------------------------------------
 
-class FakeCpu:
-    """Test double for ``time.process_time``: CPU seconds that the test sets."""
+class FakeClocks:
+    """Test double for the headroom's clocks: the loop's time (``record``'s and ``verdict``'s
+    ``now``), the CPU (``time.process_time``) and the pump's work (``FramePump.work_s``), advanced
+    by the test at a set busy fraction and work rate."""
 
     def __init__(self) -> None:
-        self.s = 0.0
+        self.now = self.cpu_s = self.work_s = 0.0
 
-    def __call__(self) -> float:
-        return self.s
+    def cpu(self) -> float:
+        return self.cpu_s
+
+    def work(self) -> float:
+        return self.work_s
+
+    def run(self, room: Headroom, seconds: float, busy: float, work: float) -> None:
+        """``seconds`` of samples, every ``interval_s``, at ``busy`` of a core and ``work`` s/s."""
+        step = room.config.interval_s
+        for _ in range(round(seconds / step)):
+            self.now += step
+            self.cpu_s += busy * step
+            self.work_s += work * step
+            room.record(self.now)
+
+
+def _admitted(room: Headroom, clocks: FakeClocks, streams: int, tries: int) -> list[str | None]:
+    return [room.verdict(streams, now=clocks.now) for _ in range(tries)]
 
 
 def test_headroom_projects_the_streams_admitted_before_their_load_shows() -> None:
-    async def scenario() -> list[str | None]:
-        cpu = FakeCpu()
-        room = Headroom(HeadroomConfig(max_busy=0.8, window_s=2.0, interval_s=0.02), cpu_clock=cpu)
-        room.start()
-        loop = asyncio.get_running_loop()
-        start = loop.time()
-        while loop.time() - start < 0.3:  # 50 % busy: 0.5 CPU s per s
-            await asyncio.sleep(0.02)
-            cpu.s = 0.5 * (loop.time() - start)
-        # 10 streams open at 5 % each: room for 6 more (0.5 + 6 * 0.05 = 0.8), not all at once
-        return [room.verdict(10) for _ in range(8)]
+    """Priced at the average (no work clock): 10 streams at 50 % busy cost 5 % each, so room for
+    6 more under 82 %, not for 8 at once (busy alone, 50 % + 5 %, would admit them all); once the
+    window has moved past them their share is in ``busy`` and no longer projected."""
+    clocks = FakeClocks()
+    room = Headroom(HeadroomConfig(max_busy=0.82, window_s=1.0, interval_s=0.05), cpu_clock=clocks.cpu)
+    clocks.run(room, 1.0, busy=0.5, work=0.0)
+    assert room.cost(10) == pytest.approx(0.05) and room.cost(0) == room.config.default_cost
+    verdicts = _admitted(room, clocks, 10, 8)
+    assert [v is None for v in verdicts] == [True] * 6 + [False] * 2, verdicts
+    assert all(v is not None and "busy" in v and "limit 82 %" in v for v in verdicts[6:])
+    assert room.refused == 2
+    clocks.run(room, 1.1, busy=0.5, work=0.0)  # (their load not in busy: the test holds it at 50 %)
+    assert room.verdict(10, now=clocks.now) is None
 
-    verdicts = in_thread(scenario())
-    admitted = [v is None for v in verdicts]
-    # the projection stops the 8 at once (busy alone, 50 % + 5 %, would admit them all); the
-    # first refusal sits on the limit, and a recent admission's share decays with the time
-    # between the calls (by design), so a later call may be admitted again on a busy machine
-    assert admitted[:4] == [True] * 4 and False in admitted, verdicts
-    assert all("busy" in v for v in verdicts if v is not None)
+
+def test_headroom_prices_a_stream_at_the_pumps_marginal_cost() -> None:
+    """10 streams at 50 % busy of which the pump's frames take 6 % (0.4 of a core is the replica's
+    base load): a stream costs 1.5 x 0.6 % = 0.9 %, not the average 5 %, so 46 fit under 92 %
+    (0.5 + 46 x 0.009 = 0.914) where the average would admit 8; the price never exceeds the
+    average, and before the pump has timed a frame it is the average."""
+    cfg = HeadroomConfig(max_busy=0.92, overhead=1.5)
+    clocks, other = FakeClocks(), FakeClocks()
+    marginal = Headroom(cfg, cpu_clock=clocks.cpu, work_clock=clocks.work)
+    average = Headroom(cfg, cpu_clock=other.cpu)
+    clocks.run(marginal, 1.0, busy=0.5, work=0.06)
+    other.run(average, 1.0, busy=0.5, work=0.06)
+    assert marginal.work() == pytest.approx(0.06) and average.work() is None
+    assert marginal.cost(10) == pytest.approx(0.009) and average.cost(10) == pytest.approx(0.05)
+    assert sum(v is None for v in _admitted(marginal, clocks, 10, 60)) == 46
+    assert sum(v is None for v in _admitted(average, other, 10, 60)) == 8
+
+    heavy = Headroom(cfg, cpu_clock=clocks.cpu, work_clock=clocks.work)  # the pump takes it all
+    clocks.run(heavy, 1.0, busy=0.5, work=0.5)
+    assert heavy.cost(10) == pytest.approx(0.05)  # 1.5 x 5 % capped at the average
+    idle = Headroom(cfg, cpu_clock=clocks.cpu, work_clock=clocks.work)  # streams open, no frame yet
+    clocks.run(idle, 1.0, busy=0.2, work=0.0)
+    assert idle.cost(4) == pytest.approx(0.05) and idle.cost(0) == cfg.default_cost
 
 
 def test_headroom_refuses_while_the_loop_lags() -> None:

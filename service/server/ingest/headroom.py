@@ -1,21 +1,35 @@
 """Whether this replica can take one more ingest stream (``Headroom``): measured, not counted.
 
 A sampler task (started by the first ingest connection, ``Headroom.start``) wakes every
-``interval_s`` and records two things over the last ``window_s``:
+``interval_s`` and records, over the last ``window_s``:
 
 - **event-loop lag**: how late the wake-up came (ms). Every frame of every stream waits that long
   in the loop's queue, whatever else shares the core (another process, a garbage collection);
 - **busy**: this process's CPU time (``time.process_time``, all threads) per wall-clock second,
-  as a fraction of one core.
+  as a fraction of one core;
+- **work**: the seconds the ingest pump spent on frames (``work_clock``: ``FramePump.work_s``,
+  the sum of its timed stages) per wall-clock second.
 
-``verdict(streams)`` refuses (returns the reason) when the largest lag in the window exceeds
-``max_lag_ms``, or when ``busy`` plus the expected cost of the streams admitted within the last
-``window_s`` (their load is not yet wholly in the measurement: a ramp of new patients would
-otherwise all be admitted before the first is felt; each counts for the part of the window it
-has not yet been in) and of one more stream exceeds ``max_busy``. A stream's
-expected cost is ``busy`` over the streams open (an over-estimate: it charges the replica's
-own base load to them), or ``default_cost`` while none is. The admitted streams then keep a
-bounded latency: a refused one is closed with 1013 and may try again later (docs/protocol.md).
+The rule (``verdict(streams)``): refuse (return the reason) when the largest lag in the window
+exceeds ``max_lag_ms``, or when ``busy`` plus the cost of the streams admitted within the last
+``window_s`` and of one more stream exceeds ``max_busy`` (0.9 of a core). The recent admissions
+count because their load is not yet wholly in the measurement (a ramp of new patients would
+otherwise all be admitted before the first is felt; each counts for the part of the window it has
+not yet been in).
+
+A stream is priced at its **marginal** cost (``cost``): the pump's measured time per frame times
+the open streams' frame rate (``work / streams``), times ``overhead`` for what each frame costs
+outside the pump's stages (the socket's receive and send, the landmark checks: bench/ingest.py
+measured 0.24 ms of CPU a frame for 0.16 ms in the stages at 100 patients), and never more than
+``busy / streams``. The replica's whole CPU over its open streams, the rule before, also charged
+the base load (the replay stream, the sampler, the rounds' fixed costs) to each stream: several
+times the marginal cost with few streams open, so a replica refused patients while most of its
+core was idle (84 of 100 admitted at 70 % busy). Without a work clock, or before the pump has
+timed a frame, the price is ``busy / streams``, or ``default_cost`` while no stream is open.
+Only ``busy`` decides at steady state (the price matters for the admissions not yet felt), so
+the ceiling is what bounds the admitted streams' latency: at 0.9 of a core bench/ingest.py keeps
+their p99 within 100 ms (docs/scaling.md "Ingest admission"); the lag guard covers a core that
+other work takes. A refused stream is closed with 1013 and may try again later (docs/protocol.md).
 """
 
 from __future__ import annotations
@@ -31,30 +45,37 @@ __all__ = ["Headroom", "HeadroomConfig"]
 
 @dataclass(frozen=True, slots=True)
 class HeadroomConfig:
-    """Limits of ``Headroom`` (see module docstring); ``max_busy`` is a fraction of one core."""
+    """Limits of ``Headroom`` (see module docstring); ``max_busy`` is a fraction of one core,
+    ``overhead`` a frame's CPU over the pump's timed share of it."""
 
     max_lag_ms: float = 50.0
-    max_busy: float = 0.75
+    max_busy: float = 0.9
     window_s: float = 1.0
     interval_s: float = 0.05
     default_cost: float = 0.01  # a stream's share of a core before any is measured (1 %)
+    overhead: float = 1.5
 
     def __post_init__(self) -> None:
-        if not (self.max_lag_ms > 0 and self.max_busy > 0 and self.default_cost >= 0):
-            raise ValueError("HeadroomConfig: max_lag_ms, max_busy > 0 and default_cost >= 0 expected")
+        if not (self.max_lag_ms > 0 and self.max_busy > 0 and self.default_cost >= 0 and self.overhead >= 1):
+            raise ValueError("HeadroomConfig: max_lag_ms, max_busy > 0, default_cost >= 0 and "
+                             "overhead >= 1 expected")
         if not 0 < self.interval_s < self.window_s:
             raise ValueError("HeadroomConfig: 0 < interval_s < window_s expected")
 
 
 class Headroom:
-    """Event-loop lag and CPU busy fraction over a window, and the admission verdict."""
+    """Event-loop lag, CPU busy fraction and the pump's work over a window, and the admission
+    verdict. ``cpu_clock`` and ``work_clock`` are cumulative seconds (tests pass doubles);
+    ``record`` takes one sample (the sampler task calls it)."""
 
     def __init__(self, config: HeadroomConfig | None = None, *,
-                 cpu_clock: Callable[[], float] = time.process_time) -> None:
+                 cpu_clock: Callable[[], float] = time.process_time,
+                 work_clock: Callable[[], float] | None = None) -> None:
         self.config = config or HeadroomConfig()
         self._cpu_clock = cpu_clock
-        self._samples: deque[tuple[float, float, float]] = deque()  # (loop time, cpu s, lag ms)
-        self._admitted: deque[float] = deque()  # loop times of recent admissions
+        self.work_clock = work_clock  # the hub sets its pump's (``FramePump.work_s``)
+        self._samples: deque[tuple[float, float, float, float]] = deque()  # (time, cpu s, work s, lag ms)
+        self._admitted: deque[float] = deque()  # times of recent admissions
         self._task: asyncio.Task[None] | None = None
         self.refused = 0
 
@@ -72,26 +93,53 @@ class Headroom:
             due = loop.time() + interval
             await asyncio.sleep(interval)
             now = loop.time()
-            self._samples.append((now, self._cpu_clock(), max(0.0, (now - due) * 1e3)))
-            while self._samples and self._samples[0][0] < now - self.config.window_s:
-                self._samples.popleft()
+            self.record(now, max(0.0, (now - due) * 1e3))
+
+    def record(self, now: float, lag_ms: float = 0.0) -> None:
+        """One sample at ``now`` (the loop's clock): the clocks' readings and the lag seen."""
+        work = self.work_clock() if self.work_clock is not None else 0.0
+        self._samples.append((now, self._cpu_clock(), work, lag_ms))
+        while self._samples and self._samples[0][0] < now - self.config.window_s:
+            self._samples.popleft()
 
     def lag_ms(self) -> float:
         """The largest event-loop lag in the window (ms; 0 before any sample)."""
-        return max((lag for _, _, lag in self._samples), default=0.0)
+        return max((lag for *_, lag in self._samples), default=0.0)
 
     def busy(self) -> float | None:
         """CPU seconds per second over the window (None before two samples)."""
+        return self._rate(1)
+
+    def work(self) -> float | None:
+        """The pump's seconds on frames per second over the window (None before two samples or
+        without a work clock)."""
+        return self._rate(2) if self.work_clock is not None else None
+
+    def _rate(self, k: int) -> float | None:
         if len(self._samples) < 2:
             return None
-        (t0, c0, _), (t1, c1, _) = self._samples[0], self._samples[-1]
-        return (c1 - c0) / (t1 - t0) if t1 > t0 else None
+        first, last = self._samples[0], self._samples[-1]
+        return (last[k] - first[k]) / (last[0] - first[0]) if last[0] > first[0] else None
 
-    def verdict(self, streams: int) -> str | None:
+    def cost(self, streams: int) -> float:
+        """The expected share of a core of one more stream beside ``streams`` open ones: the
+        marginal cost measured (see module docstring), capped by the average."""
+        cfg, busy = self.config, self.busy()
+        if busy is None or streams <= 0:
+            return cfg.default_cost
+        average = busy / streams
+        work = self.work()
+        if not work:  # no work clock, or no frame timed yet: the average, an over-estimate
+            return average
+        return min(average, cfg.overhead * work / streams)
+
+    def verdict(self, streams: int, now: float | None = None) -> str | None:
         """None when one more stream fits beside ``streams`` open ones, else why not (the reason a
-        refused client gets); an admission is counted for the projection."""
+        refused client gets); an admission is counted for the projection. ``now``: the loop's
+        clock (read from the running loop when not given)."""
         cfg = self.config
-        now = asyncio.get_running_loop().time()
+        if now is None:
+            now = asyncio.get_running_loop().time()
         while self._admitted and self._admitted[0] < now - cfg.window_s:
             self._admitted.popleft()
         lag = self.lag_ms()
@@ -100,7 +148,7 @@ class Headroom:
                                 f"{cfg.max_lag_ms:g} ms); try again later")
         busy = self.busy()
         if busy is not None:
-            cost = busy / streams if streams else cfg.default_cost
+            cost = self.cost(streams)
             # an admission's load shows in the window's average as the window moves past it
             recent = sum(1.0 - (now - at) / cfg.window_s for at in self._admitted)
             projected = busy + cost * (recent + 1)

@@ -77,6 +77,7 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
     cfg, rt = hub.config, hub.runtime
     await websocket.accept()
     try:
+        hub.headroom.work_clock = hub.pump.work_s  # admission prices a stream by the pump's time
         refused = hub.admission()
         if refused is not None:
             raise HelloError(refused, CLOSE_TRY_AGAIN)

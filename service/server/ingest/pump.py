@@ -24,8 +24,8 @@ the last round waits for the rest of that time, so that a busy server rigs and e
 frames in one call (each call costs a fixed part, the rig about 0.35 ms and the extraction
 about 0.3 ms, and then 0.01 and 0.035 ms per frame: 90 frames a round at 100 streams of 30 Hz
 instead of 60 with at most 20 ms save about 0.01 ms a frame, for 5 ms more latency on average;
-and while patients are admitted one by one, the headroom projection prices each from what the
-open ones cost, so the rounds of a few dozen streams must not be mostly fixed parts either).
+and admission prices a stream by the pump's time per frame, ``work_s``, so the rounds' fixed
+parts are a stream's cost too).
 """
 
 from __future__ import annotations
@@ -104,6 +104,10 @@ class FramePump:
         #: seconds spent per stage (bench/ingest.py reads them): the rig, the fit, the extraction,
         #: the rest of ``LiveStream.process`` (encoding, publishing, sending, listeners)
         self.stage_s = {"rig": 0.0, "fit": 0.0, "extract": 0.0, "publish": 0.0}
+
+    def work_s(self) -> float:
+        """Seconds spent on frames so far, all stages (admission's work clock, ``Headroom``)."""
+        return sum(self.stage_s.values())
 
     def open(self, slot: Slot) -> Slot:
         """Start the task if it is not running (on the running loop); returns ``slot``."""
