@@ -75,7 +75,7 @@ def _landmark_stream() -> tuple[LandmarkDecoder, LiveStream]:
 
 
 def test_the_pump_skips_what_overflows_or_went_stale_and_processes_the_newest() -> None:
-    async def scenario() -> tuple[list[list[float]], list[int], list[tuple[int, str]]]:
+    async def scenario() -> tuple[list[list[float]], list[int], list[tuple[int, str]], list[float]]:
         decoder, stream = _landmark_stream()
         seen: list[float] = []
         stream.listeners.append(lambda live: seen.append(live.rotation.t))
@@ -86,6 +86,7 @@ def test_the_pump_skips_what_overflows_or_went_stale_and_processes_the_newest() 
         figure = stick_figure()
         rounds: list[list[float]] = []
         skipped: list[int] = []
+        waited: list[float] = []
         seq = count()
 
         def offer(t: float, world: np.ndarray = figure) -> None:
@@ -104,14 +105,16 @@ def test_the_pump_skips_what_overflows_or_went_stale_and_processes_the_newest() 
         await asyncio.sleep(0.2)
         rounds.append(seen[:])
         skipped.append(slot.skipped)
+        waited.append(pump.longest_wait_s(10.0))
         offer(4.0, np.zeros((33, 3)))  # degenerate: refused by the rig, after its checks
         await asyncio.sleep(0.2)
-        return rounds, skipped, refused
+        return rounds, skipped, refused, waited
 
-    rounds, skipped, refused = in_thread(scenario())
+    rounds, skipped, refused, waited = in_thread(scenario())
     assert rounds[0] == pytest.approx([1.0 + k / 30 for k in range(4, QUEUE + 4)]) and skipped[0] == 4
     assert rounds[1] == pytest.approx([3.2]) and skipped[1] == 6
     assert [s for s, _ in refused] == [QUEUE + 7] and "degenerate landmarks" in refused[0][1]
+    assert MAX_AGE_S + 0.05 <= waited[0] < 10.0  # the stale frame's time in the server counts
 
 
 def test_one_batch_rigs_every_stream_as_one_at_a_time_would() -> None:
@@ -207,7 +210,7 @@ def test_metrics_show_the_ingest_hub(served: tuple[str, FastAPI]) -> None:
 
 
 TIGHT = IngestConfig(ack_interval_s=0.2, min_ingest_streams=1,
-                     headroom=HeadroomConfig(max_busy=1e-9, max_lag_ms=1e6))
+                     headroom=HeadroomConfig(max_busy=1e-9, max_lag_ms=1e6, max_wait_ms=1e6))
 
 
 @pytest.mark.parametrize("served", [TIGHT], indirect=True)
@@ -302,6 +305,20 @@ def test_headroom_prices_a_stream_at_the_pumps_marginal_cost() -> None:
     idle = Headroom(cfg, cpu_clock=clocks.cpu, work_clock=clocks.work)  # streams open, no frame yet
     clocks.run(idle, 1.0, busy=0.2, work=0.0)
     assert idle.cost(4) == pytest.approx(0.05) and idle.cost(0) == cfg.default_cost
+
+
+def test_headroom_refuses_while_frames_wait_too_long_in_the_server() -> None:
+    """With CPU to spare, a stream is still refused while the pump's frames wait longer than
+    ``max_wait_ms`` (a shared or slower core), and admitted again once they do not."""
+    clocks = FakeClocks()
+    waits = {"s": 0.12}
+    room = Headroom(HeadroomConfig(max_busy=0.9, max_wait_ms=80), cpu_clock=clocks.cpu,
+                    work_clock=clocks.work, wait_probe=lambda window: waits["s"])
+    clocks.run(room, 1.0, busy=0.3, work=0.1)
+    reason = room.verdict(20, now=clocks.now)
+    assert reason is not None and "wait 120 ms" in reason and "limit 80 ms" in reason
+    waits["s"] = 0.05
+    assert room.verdict(20, now=clocks.now) is None and room.refused == 1
 
 
 def test_headroom_refuses_while_the_loop_lags() -> None:

@@ -8,14 +8,22 @@ A sampler task (started by the first ingest connection, ``Headroom.start``) wake
 - **busy**: this process's CPU time (``time.process_time``, all threads) per wall-clock second,
   as a fraction of one core;
 - **work**: the seconds the ingest pump spent on frames (``work_clock``: ``FramePump.work_s``,
-  the sum of its timed stages) per wall-clock second.
+  the sum of its timed stages) per wall-clock second;
+
+and reads, at each verdict, the **wait**: the most a frame spent in the server (offered to the
+pump, then processed) in the pump's rounds of the last ``window_s`` (``wait_probe``:
+``FramePump.longest_wait_s``).
 
 The rule (``verdict(streams)``): refuse (return the reason) when the largest lag in the window
 exceeds ``max_lag_ms``, or when ``busy`` plus the cost of the streams admitted within the last
-``window_s`` and of one more stream exceeds ``max_busy`` (0.9 of a core). The recent admissions
-count because their load is not yet wholly in the measurement (a ramp of new patients would
-otherwise all be admitted before the first is felt; each counts for the part of the window it has
-not yet been in).
+``window_s`` and of one more stream exceeds ``max_busy`` (0.9 of a core), or when the wait
+exceeds ``max_wait_ms`` (80 ms: the admitted streams' latency is the target, send to angle frame
+p99 within 100 ms; a core that other processes share, or a slower one, fills before its CPU
+reads 90 %: bench/ingest.py measured p99 110 ms at 92 % busy on a machine shared with other
+work, 42 ms at 76 %; and a pause of the whole process, a garbage collection, shows here too).
+The recent admissions count because their load is not yet wholly in the measurement (a ramp of
+new patients would otherwise all be admitted before the first is felt; each counts for the part
+of the window it has not yet been in).
 
 A stream is priced at its **marginal** cost (``cost``): the pump's measured time per frame times
 the open streams' frame rate (``work / streams``), times ``overhead`` for what each frame costs
@@ -26,10 +34,9 @@ the base load (the replay stream, the sampler, the rounds' fixed costs) to each 
 times the marginal cost with few streams open, so a replica refused patients while most of its
 core was idle (84 of 100 admitted at 70 % busy). Without a work clock, or before the pump has
 timed a frame, the price is ``busy / streams``, or ``default_cost`` while no stream is open.
-Only ``busy`` decides at steady state (the price matters for the admissions not yet felt), so
-the ceiling is what bounds the admitted streams' latency: at 0.9 of a core bench/ingest.py keeps
-their p99 within 100 ms (docs/scaling.md "Ingest admission"); the lag guard covers a core that
-other work takes. A refused stream is closed with 1013 and may try again later (docs/protocol.md).
+The price matters only for the admissions not yet felt: the ceiling and the wait are what bound
+the admitted streams' latency (docs/scaling.md "Ingest admission"); the lag guard covers a loop
+that stalls. A refused stream is closed with 1013 and may try again later (docs/protocol.md).
 """
 
 from __future__ import annotations
@@ -46,7 +53,8 @@ __all__ = ["Headroom", "HeadroomConfig"]
 @dataclass(frozen=True, slots=True)
 class HeadroomConfig:
     """Limits of ``Headroom`` (see module docstring); ``max_busy`` is a fraction of one core,
-    ``overhead`` a frame's CPU over the pump's timed share of it."""
+    ``overhead`` a frame's CPU over the pump's timed share of it, ``max_wait_ms`` the most a frame
+    may have spent in the server lately."""
 
     max_lag_ms: float = 50.0
     max_busy: float = 0.9
@@ -54,26 +62,31 @@ class HeadroomConfig:
     interval_s: float = 0.05
     default_cost: float = 0.01  # a stream's share of a core before any is measured (1 %)
     overhead: float = 1.5
+    max_wait_ms: float = 80.0
 
     def __post_init__(self) -> None:
-        if not (self.max_lag_ms > 0 and self.max_busy > 0 and self.default_cost >= 0 and self.overhead >= 1):
-            raise ValueError("HeadroomConfig: max_lag_ms, max_busy > 0, default_cost >= 0 and "
-                             "overhead >= 1 expected")
+        if not (self.max_lag_ms > 0 and self.max_busy > 0 and self.max_wait_ms > 0
+                and self.default_cost >= 0 and self.overhead >= 1):
+            raise ValueError("HeadroomConfig: max_lag_ms, max_busy, max_wait_ms > 0, default_cost >= 0 "
+                             "and overhead >= 1 expected")
         if not 0 < self.interval_s < self.window_s:
             raise ValueError("HeadroomConfig: 0 < interval_s < window_s expected")
 
 
 class Headroom:
     """Event-loop lag, CPU busy fraction and the pump's work over a window, and the admission
-    verdict. ``cpu_clock`` and ``work_clock`` are cumulative seconds (tests pass doubles);
+    verdict. ``cpu_clock`` and ``work_clock`` are cumulative seconds, ``wait_probe(window_s)`` the
+    longest wait in seconds (tests pass doubles);
     ``record`` takes one sample (the sampler task calls it)."""
 
     def __init__(self, config: HeadroomConfig | None = None, *,
                  cpu_clock: Callable[[], float] = time.process_time,
-                 work_clock: Callable[[], float] | None = None) -> None:
+                 work_clock: Callable[[], float] | None = None,
+                 wait_probe: Callable[[float], float] | None = None) -> None:
         self.config = config or HeadroomConfig()
         self._cpu_clock = cpu_clock
         self.work_clock = work_clock  # the hub sets its pump's (``FramePump.work_s``)
+        self.wait_probe = wait_probe  # ... and ``FramePump.longest_wait_s`` (seconds in a window)
         self._samples: deque[tuple[float, float, float, float]] = deque()  # (time, cpu s, work s, lag ms)
         self._admitted: deque[float] = deque()  # times of recent admissions
         self._task: asyncio.Task[None] | None = None
@@ -105,6 +118,10 @@ class Headroom:
     def lag_ms(self) -> float:
         """The largest event-loop lag in the window (ms; 0 before any sample)."""
         return max((lag for *_, lag in self._samples), default=0.0)
+
+    def wait_ms(self) -> float:
+        """The most a frame spent in the server in the window (ms; 0 without a probe)."""
+        return self.wait_probe(self.config.window_s) * 1e3 if self.wait_probe is not None else 0.0
 
     def busy(self) -> float | None:
         """CPU seconds per second over the window (None before two samples)."""
@@ -156,6 +173,10 @@ class Headroom:
                 return self._refuse(f"ingest is at capacity: the server is {100 * busy:.0f} % busy, "
                                     f"{100 * projected:.0f} % with this stream (limit "
                                     f"{100 * cfg.max_busy:.0f} %); try again later")
+        wait = self.wait_ms()
+        if wait > cfg.max_wait_ms:
+            return self._refuse(f"ingest is at capacity: frames wait {wait:.0f} ms in the server (limit "
+                                f"{cfg.max_wait_ms:g} ms); try again later")
         self._admitted.append(now)
         return None
 

@@ -104,10 +104,19 @@ class FramePump:
         #: seconds spent per stage (bench/ingest.py reads them): the rig, the fit, the extraction,
         #: the rest of ``LiveStream.process`` (encoding, publishing, sending, listeners)
         self.stage_s = {"rig": 0.0, "fit": 0.0, "extract": 0.0, "publish": 0.0}
+        #: (``time.monotonic()`` at a round's end, the seconds its oldest frame spent in the server:
+        #: from ``offer`` to the round's end) of the last rounds (admission reads them, ``Headroom``)
+        self.waits: deque[tuple[float, float]] = deque(maxlen=512)
 
     def work_s(self) -> float:
         """Seconds spent on frames so far, all stages (admission's work clock, ``Headroom``)."""
         return sum(self.stage_s.values())
+
+    def longest_wait_s(self, window_s: float) -> float:
+        """The most seconds a frame spent in the server (offered to processed, skipped ones too)
+        in the rounds that ended within the last ``window_s`` (0 when none did)."""
+        since = time.monotonic() - window_s
+        return max((wait for end, wait in self.waits if end >= since), default=0.0)
 
     def open(self, slot: Slot) -> Slot:
         """Start the task if it is not running (on the running loop); returns ``slot``."""
@@ -152,6 +161,7 @@ class FramePump:
             batch = list(self._ready)
             self._ready.clear()
             now = time.monotonic()
+            oldest = min((slot.waiting[0][1] for slot in batch if slot.waiting), default=now)
             taken = [(slot, seq, frame) for slot in batch for seq, frame in slot.fresh(now)]
             if taken:
                 self.batches += 1
@@ -159,6 +169,8 @@ class FramePump:
                     await self._process(taken)
                 except Exception:  # a bug: the pump must go on for every other stream
                     log.exception("ingest pump: a batch of %d frames failed", len(taken))
+                end = time.monotonic()
+                self.waits.append((end, end - oldest))
 
     async def _process(self, taken: list[tuple[Slot, int, Pending]]) -> None:
         stage = self.stage_s
