@@ -33,7 +33,8 @@ from core.bodyfit.kinematics import Kinematics
 from core.bodyfit.skeleton import MARKERS
 from core.bodyfit.solver import FitSettings, Observation, Pose
 
-__all__ = ["DEFAULT_BIAS", "LIMB_BONES", "SHANKS", "BiasSettings", "corrected", "depth_bias"]
+__all__ = ["ARMS", "DEFAULT_BIAS", "LIMB_BONES", "SHANKS", "BiasSettings", "arm_lengths", "corrected",
+           "depth_bias", "joint_estimate"]
 
 Float = NDArray[np.float64]
 #: Limb bones (MediaPipe landmark indices, proximal first) in chain order, so that rebuilding a
@@ -73,10 +74,17 @@ class BiasSettings:
     gain: float = 1.0
     #: never move a bone through the image plane (a corrected unit-z of the other sign: zero)
     keep_sign: bool = False
+    #: "joint": also take the arms' lengths (upper arm, forearm) from the image, as the median
+    #: of the windows' fitted ``L`` (``arm_lengths``), for the second run
+    arm_lengths: bool = False
+    #: how many times the estimate and the second run are made, each from the last run's fit
+    rounds: int = 1
 
 
 #: The shanks (indices into ``LIMB_BONES``).
 SHANKS = (1, 5)
+#: The upper arms and forearms (indices into ``LIMB_BONES``).
+ARMS = (8, 9, 10, 11)
 #: What ``fit_sequence`` uses by default: none. No setting improved both development views and
 #: kept the bundled walking clip's gait checks (docs/bodyfit.md, "Tried: MediaPipe's held depth
 #: bias"); ``fit_sequence(bias=BiasSettings(...))`` runs one.
@@ -89,7 +97,7 @@ def depth_bias(t: Float, observations: Sequence[Observation | None], poses: Sequ
     the geometric one), NaN where the window holds too few well-conditioned samples."""
     bs = bias or BiasSettings()
     if bs.method == "joint":
-        return bs.gain * _joint(t, observations, poses, kin, settings, bs)
+        return bs.gain * joint_estimate(t, observations, poses, kin, settings=settings, bias=bs)[0]
     gate = settings.sigma_world_z if bs.max_sigma is None else bs.max_sigma
     n, nb = len(observations), len(LIMB_BONES)
     diff = np.full((n, nb), np.nan)
@@ -189,10 +197,13 @@ def _weighted_median(x: Float, w: Float) -> float:
 _GRID = np.linspace(-0.8, 0.8, 161)
 
 
-def _joint(t: Float, observations: Sequence[Observation | None], poses: Sequence[Pose | None],
-           kin: Kinematics, settings: FitSettings, bs: BiasSettings) -> Float:
+def joint_estimate(t: Float, observations: Sequence[Observation | None], poses: Sequence[Pose | None],
+                   kin: Kinematics, *, settings: FitSettings, bias: BiasSettings | None = None
+                   ) -> tuple[Float, Float]:
     """Per window and bone: the bias ``b`` and length ``L`` that best explain the bone's image
-    extent ``l_t = L sqrt(1 - (uz_t - b)^2)`` (``uz_t`` MediaPipe's unit-z), with priors on both."""
+    extent ``l_t = L sqrt(1 - (uz_t - b)^2)`` (``uz_t`` MediaPipe's unit-z), with priors on both;
+    ``([T, len(LIMB_BONES)], [T, len(LIMB_BONES)])``, NaN where a window has too few samples."""
+    bs = bias or BiasSettings(method="joint")
     n, nb = len(observations), len(LIMB_BONES)
     ell = np.full((n, nb), np.nan)
     uzm = np.full((n, nb), np.nan)
@@ -220,6 +231,7 @@ def _joint(t: Float, observations: Sequence[Observation | None], poses: Sequence
             uzm[i, j] = mp[2] / mp_len
             sig[i, j] = math.sqrt(2.0) * sig_px * z / obs.camera.f
     out = np.full((n, nb), np.nan)
+    length = np.full((n, nb), np.nan)
     for i in range(n):
         near = np.abs(t - t[i]) <= bs.window_s
         for j in chosen:
@@ -236,5 +248,18 @@ def _joint(t: Float, observations: Sequence[Observation | None], poses: Sequence
             L = (np.sum(lj * root / var, axis=1) + pl * L0[j]) / (np.sum(c / var, axis=1) + pl)
             cost = (np.sum((lj - L[:, None] * root) ** 2 / var, axis=1) + pl * (L - L0[j]) ** 2
                     + (_GRID / bs.sigma_bias) ** 2)
-            out[i, j] = float(_GRID[int(np.argmin(cost))])
-    return out
+            best = int(np.argmin(cost))
+            out[i, j], length[i, j] = float(_GRID[best]), float(L[best])
+    return out, length
+
+
+def arm_lengths(length: Float) -> tuple[float | None, float | None]:
+    """The upper arm's and forearm's lengths from ``joint_estimate``'s per-window ``L``
+    (``[T, len(LIMB_BONES)]``): the median over the frames and both sides (the skeleton's arms
+    share one value each), None where no window gave one."""
+    out: list[float | None] = []
+    for bones in ((8, 10), (9, 11)):
+        v = length[:, list(bones)].ravel()
+        v = v[np.isfinite(v)]
+        out.append(float(np.median(v)) if v.size else None)
+    return out[0], out[1]

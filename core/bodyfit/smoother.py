@@ -6,12 +6,14 @@ frame is fitted once more with that average as its continuity prior, with the st
 held on the floor (``contact``; ``core.bodyfit.contact``). Optionally (``bias``; off
 by default, see ``core.bodyfit.depthbias``) MediaPipe's held depth bias per limb bone is then
 estimated from that fit's geometry, taken out of the world landmarks, and the whole smoother
-runs again on the corrected landmarks.
+runs again on the corrected landmarks (``BiasSettings.rounds`` times, each from the last run's
+fit; with ``arm_lengths`` the arms' lengths of the next run are the image's too).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -25,7 +27,14 @@ from core.bodyfit.contact import (
     fit_floor,
     stance_spots,
 )
-from core.bodyfit.depthbias import DEFAULT_BIAS, BiasSettings, corrected, depth_bias
+from core.bodyfit.depthbias import (
+    DEFAULT_BIAS,
+    BiasSettings,
+    arm_lengths,
+    corrected,
+    depth_bias,
+    joint_estimate,
+)
 from core.bodyfit.hypotheses import agree_arms
 from core.bodyfit.kinematics import Kinematics, matrix_to_rotvec, rotvec_to_matrix
 from core.bodyfit.skeleton import BodyShape, estimate_shape
@@ -56,11 +65,26 @@ def fit_sequence(t: ArrayLike, observations: Sequence[Observation | None], *,
     out = _smooth(times, observations, settings, shape, limits, contact)
     if bias is None:
         return out
-    est = depth_bias(times, observations, [f.pose if f.valid else None for f in out], Kinematics(shape),
-                     settings=settings or FitSettings(), bias=bias)
-    fixed = [None if o is None else corrected(o, est[i], keep_sign=bias.keep_sign)
-             for i, o in enumerate(observations)]
-    return _smooth(times, fixed, settings, shape, limits, contact)
+    fs = settings or FitSettings()
+    for _ in range(max(bias.rounds, 1)):  # each round from the previous round's fit
+        poses = [f.pose if f.valid else None for f in out]
+        est, shape = _bias(times, observations, poses, shape, fs, bias)
+        fixed = [None if o is None else corrected(o, est[i], keep_sign=bias.keep_sign)
+                 for i, o in enumerate(observations)]
+        out = _smooth(times, fixed, settings, shape, limits, contact)
+    return out
+
+
+def _bias(times: np.ndarray, observations: Sequence[Observation | None], poses: Sequence[Pose | None],
+          shape: BodyShape, settings: FitSettings, bias: BiasSettings) -> tuple[np.ndarray, BodyShape]:
+    """MediaPipe's held depth bias per frame and limb bone (``core.bodyfit.depthbias``) and the
+    body's dimensions for the next run: the arms' from the image where ``bias.arm_lengths``."""
+    kin = Kinematics(shape)
+    if not (bias.method == "joint" and bias.arm_lengths):
+        return depth_bias(times, observations, poses, kin, settings=settings, bias=bias), shape
+    est, length = joint_estimate(times, observations, poses, kin, settings=settings, bias=bias)
+    upper, fore = arm_lengths(length)
+    return bias.gain * est, replace(shape, upper_arm=upper or shape.upper_arm, forearm=fore or shape.forearm)
 
 
 def _smooth(times: np.ndarray, observations: Sequence[Observation | None], settings: FitSettings | None,

@@ -199,7 +199,8 @@ def test_at_30_degrees_knee_and_hip_are_within_5_degrees_for_every_seed(motion: 
         assert (fit[LEGS] <= 5.0).all(), f"seed {seed}: {dict(zip(CHANNELS, fit.round(1), strict=True))}"
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13's 5 deg for elbow flexion: not met (7.5-18 deg)")
+@pytest.mark.xfail(strict=True, reason="issue 13's 5 deg for elbow flexion, live: not met (7.5-18 deg; the "
+                   "offline opt-in arms' route reads 3.0-5.2 at the takes' image noise, docs/bodyfit.md)")
 @pytest.mark.parametrize("view_deg", [30.0, 60.0])
 @pytest.mark.parametrize("motion", ["squat", "walk"])
 def test_elbow_flexion_is_within_5_degrees(motion: str, view_deg: float) -> None:

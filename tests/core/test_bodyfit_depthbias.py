@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from core.bodyfit import FitSettings, fit_sequence, observation
-from core.bodyfit.depthbias import LIMB_BONES, BiasSettings, corrected, depth_bias
+from core.bodyfit.depthbias import (
+    ARMS,
+    LIMB_BONES,
+    BiasSettings,
+    arm_lengths,
+    corrected,
+    depth_bias,
+    joint_estimate,
+)
 from core.bodyfit.kinematics import Kinematics, rotvec_to_matrix
 from core.bodyfit.skeleton import CAM_FROM_REST, MARKERS, estimate_shape
 from tests.core import test_bodyfit as scenes
@@ -87,3 +95,48 @@ def test_the_offline_fit_with_the_correction_fits_every_frame_and_is_no_worse() 
         got = scenes._angles_through_table(np.stack([f.R for f in fits]), np.stack([f.root for f in fits]), t)
         errs.append(float(np.mean(np.abs(got - truth)[:, scenes.LEGS])))
     assert errs[1] <= errs[0] + 0.5, f"knee/hip MAE {errs[0]:.2f} without the correction, {errs[1]:.2f} with"
+
+
+#: The arms' route (offline, opt-in): the bias of each arm bone and the arms' lengths from the image
+#: together, two rounds; with the tight image term (2 px noise in these takes, 0.1 % of 1920 px).
+ARM_ROUTE = BiasSettings(method="joint", bones=ARMS, arm_lengths=True, rounds=2)
+TIGHT = FitSettings(sigma_image=0.001)
+
+
+@pytest.mark.parametrize(("motion", "view_deg", "seed"), [("squat", 30.0, 100), ("walk", 60.0, 101)])
+def test_the_upper_arm_length_from_the_image_is_nearer_the_truth_than_the_world_landmarks(
+        motion: str, view_deg: float, seed: int) -> None:
+    """A held depth bias lengthens a bone measured from the world landmarks (its depth error adds
+    in quadrature); the joint estimate's length fits the image extent at the fitted depth."""
+    images, worlds, _, t = scenes.scene(scenes.MOTIONS[motion], view_deg, seed=seed)
+    vis = scenes._visibility()
+    obs = [observation(img, wld, vis, (scenes.W, scenes.H)) for img, wld in zip(images, worlds, strict=True)]
+    body = estimate_shape(worlds, np.tile(vis, (len(t), 1)))
+    assert body is not None
+    fits = fit_sequence(t, obs, settings=TIGHT, shape=body)
+    _, length = joint_estimate(t, obs, [f.pose for f in fits], Kinematics(body), settings=TIGHT,
+                               bias=BiasSettings(method="joint", bones=ARMS))
+    upper, fore = arm_lengths(length)
+    assert upper is not None and fore is not None
+    true = scenes.TRUE_SHAPE.upper_arm
+    assert abs(upper - true) < 0.5 * abs(body.upper_arm - true), (
+        f"upper arm {upper:.3f} m from the image, {body.upper_arm:.3f} from the world landmarks, true {true}")
+    assert abs(fore - scenes.TRUE_SHAPE.forearm) < 0.05, f"forearm {fore:.3f} m from the image"
+
+
+def test_the_arms_route_brings_the_offline_elbows_nearer_the_truth() -> None:
+    images, worlds, truth, t = scenes.scene(scenes.squat, 60.0, seed=100)
+    vis = scenes._visibility()
+    obs = [observation(img, wld, vis, (scenes.W, scenes.H)) for img, wld in zip(images, worlds, strict=True)]
+    errs = []
+    for bias in (None, ARM_ROUTE):
+        fits = fit_sequence(t, obs, settings=TIGHT, bias=bias)
+        assert all(f.valid for f in fits)
+        got = scenes._angles_through_table(np.stack([f.R for f in fits]), np.stack([f.root for f in fits]), t)
+        errs.append(np.mean(np.abs(got - truth)[int(2 * scenes.FPS):], axis=0))
+    before, after = errs
+    report = f"elbow MAE r/l {before[scenes.ARMS].round(1)} without, {after[scenes.ARMS].round(1)} with"
+    assert (after[scenes.ARMS] <= 5.0).all(), report
+    assert after[scenes.ARMS].mean() < before[scenes.ARMS].mean(), report
+    legs = f"knee/hip MAE {before[scenes.LEGS].round(1)} without, {after[scenes.LEGS].round(1)} with"
+    assert after[scenes.LEGS].mean() <= before[scenes.LEGS].mean() + 0.5, legs
