@@ -267,3 +267,12 @@ def test_the_relay_reads_its_subscription_pings_a_silent_redis_and_lets_go_when_
         bus._tickets.client.close()
 
     _run(test)
+
+
+def test_a_frame_is_written_as_pack_command_would_write_it() -> None:
+    conn = _client("redis://127.0.0.1:1").connection_pool.make_connection()
+    pub = Publisher(on_failed=lambda exc: None, on_recovered=lambda: None)
+    for channel, message in (("jt:frames:live-r1", b"f" + bytes(range(256))), ("jt:frames:ü-2", b""),
+                             ("jt:frames:live-r1", b"h{}\r\n")):
+        written = pub._header(channel) + b"$%d\r\n" % len(message) + message + b"\r\n"
+        assert written == b"".join(conn.pack_command("PUBLISH", channel, message))

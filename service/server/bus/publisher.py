@@ -70,6 +70,7 @@ class Publisher:
         self._wake = asyncio.Event()  # something queued, or the reply reader ended
         self._replies_due = asyncio.Event()  # something written whose reply is not read yet
         self._unanswered = 0
+        self._headers: dict[str, bytes] = {}
 
     @property
     def unanswered(self) -> int:
@@ -83,7 +84,7 @@ class Publisher:
         if (writer is not None and conn is not None and not self.outbox
                 and not writer.transport.is_closing()
                 and writer.transport.get_write_buffer_size() <= self.write_buffer_max):
-            writer.writelines(conn.pack_command("PUBLISH", channel, message))
+            writer.writelines((self._header(channel), b"$%d\r\n" % len(message), message, b"\r\n"))
             self._written(1)
             self.direct += 1
             return
@@ -91,6 +92,18 @@ class Publisher:
             self.dropped += 1
         self.outbox.append((channel, message))
         self._wake.set()
+
+    def _header(self, channel: str) -> bytes:
+        """``PUBLISH channel`` as RESP, the message's length and bytes to follow: what
+        ``pack_command`` writes, made once per channel (``pack_command`` cost more than the rest
+        of a frame's way to the socket; bench/redis_publish.py)."""
+        header = self._headers.get(channel)
+        if header is None:
+            if len(self._headers) >= OUTBOX_MAX:  # channels of streams long gone
+                self._headers.clear()
+            name = channel.encode()
+            header = self._headers[channel] = b"*3\r\n$7\r\nPUBLISH\r\n$%d\r\n%s\r\n" % (len(name), name)
+        return header
 
     def _written(self, n: int) -> None:
         self.published += n
