@@ -29,6 +29,12 @@ split in two, paired by stream and seq: "A -> Redis" (probe minus same-replica v
 publisher and Redis, against A's direct send to its own viewer) and "Redis -> B's viewer" (cross
 minus probe: B's relay, its broadcaster and the socket to the viewer).
 
+``--slice-us N``: in the "after" runs (all runs without ``--baseline``; ``--baseline`` naming
+this same checkout then compares the slice alone), Redis and the replicas ask the kernel for an
+N us scheduler slice
+(EEVDF's per-task slice, Linux 6.6+; x86-64): a shorter slice lets a woken Redis or B preempt
+A on the shared core sooner.
+
 ``--baseline DIR`` (another checkout of the project, e.g. ``git worktree add /tmp/base HEAD~3``):
 each repetition measures the baseline's replicas ("before") and then this checkout's ("after"),
 so a change is compared with what it changed under the same load; a table of all runs ends it.
@@ -83,9 +89,10 @@ def cpu_s(pid: int) -> float:
 
 
 @contextmanager
-def servers(core: int, tree: Path = ROOT, nice: int = 0) -> Iterator[tuple[str, str, dict[str, int], str]]:
+def servers(core: int, tree: Path = ROOT, nice: int = 0,
+            slice_us: int = 0) -> Iterator[tuple[str, str, dict[str, int], str]]:
     """Redis and replicas A and B (the service of checkout ``tree``) pinned to ``core``: (A's
-    address, B's address, pids by name, Redis's URL)."""
+    address, B's address, pids by name, Redis's URL); ``slice_us``: their scheduler slice."""
     redis_port, port_a, port_b = free_port(), free_port(), free_port()
     url = f"redis://127.0.0.1:{redis_port}"
     pin = ["taskset", "-c", str(core), *(["nice", "-n", str(nice)] if nice else [])]
@@ -105,6 +112,9 @@ def servers(core: int, tree: Path = ROOT, nice: int = 0) -> Iterator[tuple[str, 
                      "--max-camera-streams", "0"], cwd=tree, env=env, stdout=subprocess.DEVNULL)
             for port in (port_a, port_b):
                 _wait_health(f"http://127.0.0.1:{port}")
+            if slice_us:
+                for proc in procs.values():
+                    set_slice(proc.pid, slice_us, nice)
             yield f"127.0.0.1:{port_a}", f"127.0.0.1:{port_b}", {n: p.pid for n, p in procs.items()}, url
         finally:
             for proc in reversed(procs.values()):  # the replicas first, then Redis
@@ -114,6 +124,19 @@ def servers(core: int, tree: Path = ROOT, nice: int = 0) -> Iterator[tuple[str, 
                     proc.wait(15)
                 except subprocess.TimeoutExpired:
                     proc.kill()
+
+
+def set_slice(pid: int, slice_us: int, nice: int) -> None:
+    """Every thread of ``pid`` asks the kernel (EEVDF, Linux 6.6+) for a ``slice_us`` scheduler
+    slice (``sched_setattr``'s ``sched_runtime`` under SCHED_OTHER; ``nice`` kept)."""
+    import ctypes
+    import struct
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    attr = struct.pack("IIQiIQQQII", 56, 0, 0, nice, 0, slice_us * 1000, 0, 0, 0, 1024)
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        if libc.syscall(314, int(tid), ctypes.create_string_buffer(attr, 56), 0) != 0:  # x86-64 sched_setattr
+            raise OSError(ctypes.get_errno(), f"sched_setattr of thread {tid} of {pid}")
 
 
 def _wait_health(base: str, timeout: float = 120) -> None:
@@ -274,9 +297,9 @@ def split(run: Run, probe: dict[tuple[int, int], float]) -> dict[str, float]:
             "redis_to_b_p99_ms": float(np.percentile(to_b, 99)), "probed": len(keys)}
 
 
-def measure(args: argparse.Namespace, tree: Path) -> dict[str, Any]:
+def measure(args: argparse.Namespace, tree: Path, slice_us: int = 0) -> dict[str, Any]:
     """One run with the replicas of checkout ``tree``."""
-    with servers(args.server_core, tree, args.nice) as (addr_a, addr_b, pids, url), \
+    with servers(args.server_core, tree, args.nice, slice_us) as (addr_a, addr_b, pids, url), \
             tempfile.TemporaryDirectory() as tmp:
         probe = None
         if args.probe:
@@ -326,6 +349,9 @@ def main() -> None:
     p.add_argument("--warmup", type=float, default=5.0)
     p.add_argument("--server-core", type=int, default=0)
     p.add_argument("--client-core", type=int, default=1)
+    p.add_argument("--slice-us", type=int, default=0,
+                   help="scheduler slice of Redis and the replicas, e.g. 100, in the 'after' runs only "
+                        "(module doc); 0: the kernel's default")
     p.add_argument("--nice", type=int, default=0,
                    help="niceness of Redis, the replicas and the load (e.g. -10 as root, on a machine shared "
                         "with other work; both checkouts alike)")
@@ -344,7 +370,7 @@ def main() -> None:
     rows: list[tuple[str, dict[str, Any]]] = []
     for _ in range(args.repeat):
         for label, tree in trees:
-            result = measure(args, tree)
+            result = measure(args, tree, args.slice_us if label == "after" or not args.baseline else 0)
             rows.append((label, result))
             print(json.dumps(result), flush=True)
             print(f"\n{label}: {result['streams']} streams x {result['rate_hz']:g} Hz: same replica p50/p99 "
