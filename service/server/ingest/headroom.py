@@ -16,11 +16,13 @@ pump, then processed) in the pump's rounds of the last ``window_s`` (``wait_prob
 
 The rule (``verdict(streams)``): refuse (return the reason) when the largest lag in the window
 exceeds ``max_lag_ms``, or when ``busy`` plus the cost of the streams admitted within the last
-``window_s`` and of one more stream exceeds ``max_busy`` (0.9 of a core), or when the wait
+``window_s`` and of one more stream exceeds ``max_busy`` (0.85 of a core), or when the wait
 exceeds ``max_wait_ms`` (80 ms: the admitted streams' latency is the target, send to angle frame
 p99 within 100 ms; a core that other processes share, or a slower one, fills before its CPU
-reads 90 %: bench/ingest.py measured p99 110 ms at 92 % busy on a machine shared with other
-work, 42 ms at 76 %; and a pause of the whole process, a garbage collection, shows here too).
+reads 90 %: bench/ingest.py measured p99 75 ms at 84 % busy, 111-201 ms at 86-92 %, 41-43 ms at
+75-80 %; and a pause of the whole process, a garbage collection, shows here too). The ceiling
+is the latency's guard, so it errs low: at 0.9 the admitted streams' p99 passed 100 ms in two
+runs of four (docs/scaling.md "Ingest admission").
 The recent admissions count because their load is not yet wholly in the measurement (a ramp of
 new patients would otherwise all be admitted before the first is felt; each counts for the part
 of the window it has not yet been in).
@@ -57,7 +59,7 @@ class HeadroomConfig:
     may have spent in the server lately."""
 
     max_lag_ms: float = 50.0
-    max_busy: float = 0.9
+    max_busy: float = 0.85
     window_s: float = 1.0
     interval_s: float = 0.05
     default_cost: float = 0.01  # a stream's share of a core before any is measured (1 %)
