@@ -189,6 +189,9 @@ def test_a_backlog_is_skipped_to_its_newest_frame_and_the_count_reaches_the_clie
                 ack = json.loads(message)
         skipped = slot.skipped
         assert skipped + hub.pump.frames == len(times)  # each frame processed or skipped, once
+        # admission reads the pump's own clocks: its time on frames, and the backlog's wait
+        assert hub.headroom.work_clock is not None and hub.headroom.work_clock() > 0
+        assert hub.headroom.wait_probe is not None and hub.headroom.wait_probe(60.0) > 0
     assert got == sorted(got) and set(got) <= set(times) and got[-1] == times[-1]
     assert skipped > 0 and len(got) <= len(times) - skipped
     assert ack["rejected"] == 0

@@ -77,8 +77,6 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
     cfg, rt = hub.config, hub.runtime
     await websocket.accept()
     try:
-        # admission prices a stream by the pump's time, and reads how long its frames wait
-        hub.headroom.work_clock, hub.headroom.wait_probe = hub.pump.work_s, hub.pump.longest_wait_s
         refused = hub.admission()
         if refused is not None:
             raise HelloError(refused, CLOSE_TRY_AGAIN)

@@ -154,7 +154,9 @@ class IngestHub:
         self.links: dict[str, Link] = {}  # stream id -> connection
         self.camera_active = 0  # camera slots taken (held until the estimator is closed)
         self.pump = FramePump()  # latest-wins, batched processing of the ingest streams' frames
-        self.headroom = Headroom(self.config.headroom)
+        # admission prices a stream by the pump's time per frame and reads how long frames wait
+        self.headroom = Headroom(self.config.headroom, work_clock=self.pump.work_s,
+                                 wait_probe=self.pump.longest_wait_s)
         self.skipped_closed = 0  # frames skipped on ingest connections that have closed
         self._ids = itertools.count(1)
         self._claiming: set[str] = set()  # ids whose replica-wide claim is being awaited
