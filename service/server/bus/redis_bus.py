@@ -111,6 +111,7 @@ class RedisBus:
         self._tasks: list[asyncio.Task[None]] = []
         self._down: dict[str, str] = {}  # part (publish, registry, relay) -> what failed
         self.relayed = 0
+        self.unreadable = 0  # relayed messages dropped because they could not be read (a bad hello, ...)
         self._relay_rx = 0.0  # loop time of the subscriber connection's last read
         self._relay_answered = False  # the current subscriber connection has had a reply
 
@@ -240,7 +241,8 @@ class RedisBus:
     def health(self) -> dict[str, Any]:
         return {"kind": "redis", "replica": self.replica, "up": not self._down, "down": dict(self._down),
                 "published": self._publisher.published, "dropped": self._publisher.dropped,
-                "relayed": self.relayed, "relays": len(self._relays), "outbox": len(self._publisher.outbox),
+                "relayed": self.relayed, "unreadable": self.unreadable, "relays": len(self._relays),
+                "outbox": len(self._publisher.outbox),
                 "claims": len(self.claims.held),
                 "revocations": self._revocations.health()}
 
@@ -431,7 +433,13 @@ class RedisBus:
             self._relay_answered = True
             self._recovered("relay")
         if isinstance(reply, list) and len(reply) == 3 and reply[0] == b"message":
-            self._deliver(reply[1], reply[2])
+            try:
+                self._deliver(reply[1], reply[2])
+            except Exception as exc:  # a message this replica cannot read: it, not the relay, is lost
+                self.unreadable += 1
+                if self.unreadable == 1 or self.unreadable % 1000 == 0:
+                    log.warning("redis relay: %d unreadable message(s) dropped, the last on %r (%s: %s)",
+                                self.unreadable, reply[1], type(exc).__name__, exc)
 
     def _deliver(self, channel: bytes | str, data: Any) -> None:
         name = channel.decode() if isinstance(channel, bytes) else channel
@@ -440,13 +448,17 @@ class RedisBus:
             return
         tag, body = data[:1], data[1:]
         if tag == FRAME:
+            text = frame_json(body) if watched.broadcaster.wants_json else None  # raises for bad msgpack
             self.relayed += 1
             watched.frames_in += 1
-            text = frame_json(body) if watched.broadcaster.wants_json else None
             watched.broadcaster.publish(EncodedFrame(msgpack=body, json=text))
         elif tag == HELLO:
-            old, watched.hello = watched.hello, body.decode()
-            watched.broadcaster.announce(watched.hello, keep_queue=same_layout(old, watched.hello))
+            hello = body.decode()  # read whole before it replaces the hello the viewers have
+            if not isinstance(json.loads(hello), dict):
+                raise ValueError("a hello that is not a JSON object")
+            keep = same_layout(watched.hello, hello)
+            watched.hello = hello
+            watched.broadcaster.announce(hello, keep_queue=keep)
         elif tag == END:
             self._end_relay(watched.id, body.decode(errors="replace"))
 
