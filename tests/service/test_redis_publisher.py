@@ -274,5 +274,5 @@ def test_a_frame_is_written_as_pack_command_would_write_it() -> None:
     pub = Publisher(on_failed=lambda exc: None, on_recovered=lambda: None)
     for channel, message in (("jt:frames:live-r1", b"f" + bytes(range(256))), ("jt:frames:ü-2", b""),
                              ("jt:frames:live-r1", b"h{}\r\n")):
-        written = pub._header(channel) + b"$%d\r\n" % len(message) + message + b"\r\n"
+        written = b"".join(pub._packed(channel, message))  # what send and the backlog's batches write
         assert written == b"".join(conn.pack_command("PUBLISH", channel, message))

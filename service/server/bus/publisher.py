@@ -84,7 +84,7 @@ class Publisher:
         if (writer is not None and conn is not None and not self.outbox
                 and not writer.transport.is_closing()
                 and writer.transport.get_write_buffer_size() <= self.write_buffer_max):
-            writer.writelines((self._header(channel), b"$%d\r\n" % len(message), message, b"\r\n"))
+            writer.writelines(self._packed(channel, message))
             self._written(1)
             self.direct += 1
             return
@@ -92,6 +92,10 @@ class Publisher:
             self.dropped += 1
         self.outbox.append((channel, message))
         self._wake.set()
+
+    def _packed(self, channel: str, message: bytes) -> tuple[bytes, bytes, bytes, bytes]:
+        """``PUBLISH channel message`` as RESP, in four pieces (``writelines`` joins them once)."""
+        return self._header(channel), b"$%d\r\n" % len(message), message, b"\r\n"
 
     def _header(self, channel: str) -> bytes:
         """``PUBLISH channel`` as RESP, the message's length and bytes to follow: what
@@ -158,7 +162,7 @@ class Publisher:
                     continue
                 n = min(len(self.outbox), BATCH)
                 batch = [self.outbox.popleft() for _ in range(n)]
-                writer.writelines(conn.pack_commands([("PUBLISH", c, m) for c, m in batch]))
+                writer.writelines([part for c, m in batch for part in self._packed(c, m)])
                 self._written(n)
                 await asyncio.sleep(0)  # the rest of the loop's work, then the next batch
         finally:

@@ -371,7 +371,7 @@ class RedisBus:
             while True:
                 try:
                     data = await reader.read(1 << 16)
-                except (ConnectionError, OSError) as exc:
+                except OSError as exc:
                     if watch.done():
                         break
                     raise redis.ConnectionError(f"reading the subscription: {exc}") from exc
