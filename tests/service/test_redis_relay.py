@@ -413,3 +413,24 @@ def test_a_message_that_cannot_be_read_is_dropped_and_the_relay_goes_on() -> Non
         await _stop(task, bus, client, admin)
 
     _run(test)
+
+
+def test_a_publisher_whose_ping_an_acl_refuses_stays_connected() -> None:
+    async def test(url: str, pid: int) -> None:
+        admin = _client(url)
+        await admin.execute_command("ACL", "SETUSER", "noping", "on", ">pw", "~*", "allchannels", "+@all",
+                                    "-ping")
+        client = _client(url.replace("redis://", "redis://noping:pw@"), socket_timeout=1.0)
+        failed: list[BaseException] = []
+        pub = Publisher(on_failed=failed.append, on_recovered=lambda: None, ping_s=0.05, retry_s=0.05,
+                        check_channel="jt-test:check")
+        task = asyncio.create_task(pub.run(client))
+        await _until(lambda: pub.pings >= 10, "pings answered (by an error: Redis answered)")
+        assert pub.quiet and not failed, failed  # one connection all along, replies off
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        for c in (client, admin):
+            await c.aclose()
+
+    _run(test)

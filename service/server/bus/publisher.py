@@ -13,10 +13,12 @@ of receivers, which nobody needs), so neither Redis nor this replica wakes for o
 task of its own instead: every ``ping_s`` it writes ``CLIENT REPLY ON``, ``PING``, ``CLIENT REPLY
 OFF`` in one write (no ``PUBLISH`` can come between, the loop is single-threaded) and reads the
 two replies; one that takes ``socket_timeout`` (the client's, 2 s in ``RedisBus``), an error
-reply or a closed connection ends the connection, so a dead Redis is noticed within ``ping_s``
-plus ``socket_timeout``. With replies off an error reply to a ``PUBLISH`` (an ACL that refuses
-the command or the channel) would go unseen, so each connection first publishes an empty message
-on ``check_channel`` with replies on and fails like an outage when that is refused. A Redis or
+reply to ``CLIENT REPLY ON`` or a closed connection ends the connection, so a dead Redis is
+noticed within ``ping_s`` plus ``socket_timeout`` (an error reply to the ``PING``, from an ACL
+that refuses it, is an answer: Redis is there). With replies off an error reply to a
+``PUBLISH`` (an ACL that refuses the command or the channel) would go unseen, so each
+connection first publishes an empty message on ``check_channel`` with replies on and fails like
+an outage when that is refused. A Redis or
 ACL that refuses ``CLIENT REPLY`` itself leaves replies on: a task then reads every reply, as
 before (``replies_off=False`` asks for that).
 
@@ -203,7 +205,8 @@ class Publisher:
                     raise redis.ConnectionError("the connection closed")
                 writer.write(ping)  # one write: no PUBLISH between, so exactly these two replies
                 await conn.read_response()  # +OK; raises on the socket timeout, an error, a closed socket
-                await conn.read_response()  # +PONG
+                with contextlib.suppress(redis.ResponseError):  # an ACL that refuses PING: answered too
+                    await conn.read_response()  # +PONG
                 self.pings += 1
         finally:
             self._wake.set()  # the writer notices
