@@ -218,7 +218,8 @@ def test_a_channel_let_go_of_delivers_nothing_more_and_one_watched_again_deliver
     _run(test)
 
 
-def test_a_connection_cut_mid_message_is_a_gap_then_frames_and_leaves_no_task() -> None:
+def test_a_connection_cut_mid_message_is_a_gap_then_frames_and_leaves_no_task(
+        caplog: pytest.LogCaptureFixture) -> None:
     async def test(url: str, pid: int) -> None:
         proxy = _Proxy(int(url.rsplit(":", 1)[1]))
         bus, client = _relaying(await proxy.start())
@@ -242,6 +243,8 @@ def test_a_connection_cut_mid_message_is_a_gap_then_frames_and_leaves_no_task() 
         await proxy.close()
 
     _run(test)
+    unhandled = [r for r in caplog.records if r.name == "asyncio" and r.levelname == "ERROR"]
+    assert not unhandled, [r.getMessage() for r in unhandled]
 
 
 def test_the_publisher_keeps_its_replies_in_step_with_a_slow_redis_and_reconnects_when_too_slow() -> None:
@@ -415,7 +418,7 @@ def test_a_message_that_cannot_be_read_is_dropped_and_the_relay_goes_on() -> Non
     _run(test)
 
 
-def test_a_publisher_whose_ping_an_acl_refuses_stays_connected() -> None:
+def test_a_publisher_whose_ping_an_acl_refuses_stays_up_and_one_whose_publish_it_refuses_fails() -> None:
     async def test(url: str, pid: int) -> None:
         admin = _client(url)
         await admin.execute_command("ACL", "SETUSER", "noping", "on", ">pw", "~*", "allchannels", "+@all",
@@ -430,7 +433,21 @@ def test_a_publisher_whose_ping_an_acl_refuses_stays_connected() -> None:
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
-        for c in (client, admin):
+        # an ACL that refuses PUBLISH itself: every connection fails at its check, nothing is written
+        await admin.execute_command("ACL", "SETUSER", "nopublish", "on", ">pw", "~*", "allchannels", "+@all",
+                                    "-publish")
+        refused_client = _client(url.replace("redis://", "redis://nopublish:pw@"), socket_timeout=1.0)
+        refused = Publisher(on_failed=failed.append, on_recovered=lambda: None, retry_s=0.05,
+                            check_channel="jt-test:check")
+        task = asyncio.create_task(refused.run(refused_client))
+        await _until(lambda: len(failed) >= 3, "the refused check ends each connection")
+        assert all(isinstance(exc, redis.ResponseError) for exc in failed), failed
+        refused.send("jt-test:check", b"never")
+        assert refused.direct == 0
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        for c in (client, admin, refused_client):
             await c.aclose()
 
     _run(test)
