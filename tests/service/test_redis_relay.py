@@ -298,6 +298,8 @@ def test_the_publisher_keeps_its_replies_in_step_with_a_slow_redis_and_reconnect
         for t in (receiving, task):
             with contextlib.suppress(asyncio.CancelledError):
                 await t
+        left = [t for t in asyncio.all_tasks() if "liveness" in t.get_name() and not t.done()]
+        assert not left, f"the publisher left its liveness task behind: {left}"
         await sub.aclose()
         for c in (client, admin):
             await c.aclose()
