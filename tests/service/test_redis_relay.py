@@ -453,3 +453,26 @@ def test_a_publisher_whose_ping_an_acl_refuses_stays_up_and_one_whose_publish_it
             await c.aclose()
 
     _run(test)
+
+
+def test_a_relay_whose_ping_an_acl_refuses_stays_up(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(redis_bus, "_HEALTH_S", 0.1)  # a PING after 0.1 s of silence, not 5 s
+    monkeypatch.setattr(redis_bus, "_WATCH_S", 0.02)
+
+    async def test(url: str, pid: int) -> None:
+        admin = _client(url)
+        await admin.execute_command("ACL", "SETUSER", "noping", "on", ">pw", "~*", "allchannels", "+@all",
+                                    "-ping")
+        bus, client = _relaying(url.replace("redis://", "redis://noping:pw@"))
+        failed: list[BaseException] = []
+        bus._failed = lambda part, exc: failed.append(exc)  # type: ignore[method-assign]
+        _, got = _watch(bus, "s")
+        task = asyncio.create_task(bus._relay_loop(), name="redis relay (test)")
+        await _subscribed(admin, bus.channel("s"))
+        await asyncio.sleep(1.0)  # silent: a PING every 0.1 s or so, each refused
+        assert not failed, failed
+        await admin.publish(bus.channel("s"), FRAME + b"after")
+        await _until(lambda: got.got == [b"after"], "frames on the same connection")
+        await _stop(task, bus, client, admin)
+
+    _run(test)

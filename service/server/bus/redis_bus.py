@@ -114,6 +114,7 @@ class RedisBus:
         self.unreadable = 0  # relayed messages dropped because they could not be read (a bad hello, ...)
         self._relay_rx = 0.0  # loop time of the subscriber connection's last read
         self._relay_answered = False  # the current subscriber connection has had a reply
+        self._relay_pinging = False  # its last command is a PING (an error reply then answers it)
 
     # -- the StreamBus interface ---------------------------------------------------------------
 
@@ -364,7 +365,7 @@ class RedisBus:
         if reader is None or writer is None:
             raise redis.ConnectionError("connected without a stream")
         loop = asyncio.get_running_loop()
-        self._relay_rx = loop.time()
+        self._relay_rx, self._relay_pinging = loop.time(), False
         watch = asyncio.create_task(self._relay_watch(conn, writer), name="redis relay watch")
         parser = hiredis.Reader()
         try:
@@ -407,8 +408,10 @@ class RedisBus:
                     return
                 if wanted - subscribed:
                     writer.writelines(conn.pack_command("SUBSCRIBE", *sorted(wanted - subscribed)))
+                    self._relay_pinging = False
                 if subscribed - wanted:
                     writer.writelines(conn.pack_command("UNSUBSCRIBE", *sorted(subscribed - wanted)))
+                    self._relay_pinging = False
                 subscribed = wanted
                 self._resubscribe.clear()
                 with contextlib.suppress(TimeoutError):
@@ -421,14 +424,17 @@ class RedisBus:
                     raise redis.TimeoutError(f"no answer to PING within {timeout} s")
                 if pinged is None and now - self._relay_rx > _HEALTH_S:
                     writer.writelines(conn.pack_command("PING"))
-                    pinged = now
+                    pinged, self._relay_pinging = now, True
         finally:
             writer.transport.abort()  # the reader wakes and sees this task done
 
     def _on_reply(self, reply: Any) -> None:
         """One reply on the subscriber connection: a message, a (un)subscribe confirmation, a pong."""
         if isinstance(reply, hiredis.ReplyError):
-            raise redis.ResponseError(str(reply))
+            if not self._relay_pinging:  # a SUBSCRIBE refused (an ACL): the connection fails
+                raise redis.ResponseError(str(reply))
+            self._relay_pinging = False  # the PING's, from an ACL that refuses PING: Redis answered
+            return
         if not self._relay_answered:
             self._relay_answered = True
             self._recovered("relay")
