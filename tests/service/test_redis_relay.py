@@ -3,10 +3,12 @@ of the test's own that can split Redis's bytes into small writes, hold them, or 
 in the middle of a message: the relay (``RedisBus._relay_loop``, its own reader parsed by
 hiredis) delivers a 200 KB frame read in pieces and messages dribbled a few bytes a write,
 whole and once; a channel let go of delivers nothing more and one watched again delivers new
-messages; a connection cut mid-message is a gap, then frames, with no task left behind. The
-publisher (``Publisher``, replies off with a PING) keeps its replies in step when Redis answers
-slowly, reconnects when it answers too slowly, and keeps each channel's order across a
-reconnect; a Redis whose CLIENT command is renamed away leaves replies on."""
+messages; a connection cut mid-message is a gap, then frames, with no task left behind; a
+message it cannot read is dropped, not the relay. The publisher (``Publisher``, replies off with
+a PING) keeps its replies in step when Redis answers slowly, reconnects when it answers too
+slowly, and keeps each channel's order across a reconnect; a Redis whose CLIENT command is
+renamed away leaves replies on. An ACL that refuses PING ends neither side's connection; one
+that refuses PUBLISH fails every publisher connection at its check."""
 
 from __future__ import annotations
 
