@@ -15,7 +15,9 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import os
 import shutil
+import signal
 import subprocess
 import time
 from collections.abc import Awaitable, Callable
@@ -476,5 +478,25 @@ def test_a_relay_whose_ping_an_acl_refuses_stays_up(monkeypatch: pytest.MonkeyPa
         await admin.publish(bus.channel("s"), FRAME + b"after")
         await _until(lambda: got.got == [b"after"], "frames on the same connection")
         await _stop(task, bus, client, admin)
+
+    _run(test)
+
+
+def test_a_publisher_on_a_client_without_a_socket_timeout_still_notices_a_silent_redis() -> None:
+    async def test(url: str, pid: int) -> None:
+        client = aioredis.Redis.from_url(url, socket_timeout=None)
+        failed: list[BaseException] = []
+        pub = Publisher(on_failed=failed.append, on_recovered=lambda: None, ping_s=0.05)
+        task = asyncio.create_task(pub.run(client))
+        await _until(lambda: pub.pings >= 1, "pinging")
+        os.kill(pid, signal.SIGSTOP)  # answers nothing: only a timeout ends the wait for the PONG
+        try:
+            await _until(lambda: bool(failed), "a silent Redis noticed", timeout=10)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        await client.aclose()
 
     _run(test)

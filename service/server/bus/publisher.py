@@ -9,18 +9,18 @@ as long as everything else the replica's loop had to do, which was most of what 
 on a busy replica; see docs/scaling.md.)
 
 The connection runs with ``CLIENT REPLY OFF``: Redis writes no reply per ``PUBLISH`` (the number
-of receivers, which nobody needs), so neither Redis nor this replica wakes for one. Liveness is a
-task of its own instead: every ``ping_s`` it writes ``CLIENT REPLY ON``, ``PING``, ``CLIENT REPLY
-OFF`` in one write (no ``PUBLISH`` can come between, the loop is single-threaded) and reads the
-two replies; one that takes ``socket_timeout`` (the client's, 2 s in ``RedisBus``), an error
-reply to ``CLIENT REPLY ON`` or a closed connection ends the connection, so a dead Redis is
-noticed within ``ping_s`` plus ``socket_timeout`` (an error reply to the ``PING``, from an ACL
-that refuses it, is an answer: Redis is there). With replies off an error reply to a
-``PUBLISH`` (an ACL that refuses the command or the channel) would go unseen, so each
-connection first publishes an empty message on ``check_channel`` with replies on and fails like
-an outage when that is refused. A Redis or
-ACL that refuses ``CLIENT REPLY`` itself leaves replies on: a task then reads every reply, as
-before (``replies_off=False`` asks for that).
+of receivers, which nobody needs), so neither Redis nor this replica wakes for one. Liveness is
+a task of its own instead: every ``ping_s`` it writes ``CLIENT REPLY ON``, ``PING``, ``CLIENT
+REPLY OFF`` in one write (no ``PUBLISH`` can come between, the loop is single-threaded) and
+reads the two replies; one that takes ``socket_timeout`` (the client's, 2 s in ``RedisBus``,
+else ``REPLY_TIMEOUT_S``), an error reply to ``CLIENT REPLY ON`` or a closed connection ends the
+connection, so a dead Redis is noticed within ``ping_s`` plus ``socket_timeout`` (an error reply
+to the ``PING``, from an ACL that refuses it, is an answer: Redis is there). With replies off an
+error reply to a ``PUBLISH`` (an ACL that refuses the command or the channel) would go unseen,
+so each connection first publishes an empty message on ``check_channel`` with replies on and
+fails like an outage when that is refused. A Redis or ACL that refuses ``CLIENT REPLY`` itself
+leaves replies on: a task then reads every reply, as before (``replies_off=False`` asks for
+that).
 
 Messages go to the outbox instead while there is no connection, or while the socket's write
 buffer holds more than ``WRITE_BUFFER_MAX`` bytes (Redis reads slower than the replica writes);
@@ -42,11 +42,12 @@ import redis
 import redis.asyncio as aioredis
 from redis.asyncio.connection import AbstractConnection
 
-__all__ = ["OUTBOX_MAX", "WRITE_BUFFER_MAX", "Publisher"]
+__all__ = ["OUTBOX_MAX", "REPLY_TIMEOUT_S", "WRITE_BUFFER_MAX", "Publisher"]
 
 OUTBOX_MAX = 20_000  # messages waiting for Redis (all streams); the oldest go first when it is full
 BATCH = 500  # messages per write at most
 PING_S = 1.0  # with replies off, Redis is asked for a PONG this often (the liveness check)
+REPLY_TIMEOUT_S = 2.0  # a reply's longest wait where the client sets no socket_timeout
 RETRY_S = 0.5  # after a failure, the next connection is tried this much later
 WRITE_BUFFER_MAX = 256 * 1024  # bytes in the socket's user-space buffer before messages queue instead
 
@@ -122,6 +123,8 @@ class Publisher:
         ``client``'s settings (address, credentials, TLS, timeouts)."""
         while True:
             conn: AbstractConnection = client.connection_pool.make_connection()  # type: ignore[no-untyped-call]
+            if conn.socket_timeout is None:  # else a silent Redis is waited for for ever
+                conn.socket_timeout = REPLY_TIMEOUT_S
             try:
                 await conn.connect()  # type: ignore[no-untyped-call]
                 await self._serve(conn)
