@@ -44,6 +44,9 @@ MIN_STEP_S = 1e-3
 MAX_TIME_S = 1e12
 
 
+_MAX, _MIN = np.maximum.reduce, np.minimum.reduce
+
+
 class FrameError(ValueError):
     """One frame is refused; the message is the reason sent back to the client."""
 
@@ -105,12 +108,23 @@ def _floats(value: object, n: int, name: str, shape: str, limit: float = math.in
     if len(value) != 4 * n:
         raise FrameError(f"{name}: expected {4 * n} bytes ({shape} float32), got {len(value)}")
     arr = np.frombuffer(value, dtype="<f4").astype(np.float64)
-    largest = float(np.abs(arr).max(initial=0.0))
+    largest = float(_MAX(np.abs(arr), initial=0.0))  # ``.max(initial=0.0)`` without its Python layer
     if not math.isfinite(largest):
         raise FrameError(f"{name}: {int((~np.isfinite(arr)).sum())} non-finite value(s)")
     if largest > limit:
         raise FrameError(f"{name}: a value of {largest:.3g}; expected at most {limit:g} in size")
     return arr, largest
+
+
+def _visibility(value: object, n: int) -> Float:
+    """``n`` visibilities: ``read_floats`` of ``value``, in 0..1. In the common case two reductions
+    (a NaN or inf fails their test too); a value that fails is read again for its reason."""
+    if isinstance(value, bytes) and len(value) == 4 * n:
+        arr = np.frombuffer(value, dtype="<f4").astype(np.float64)
+        if _MIN(arr) >= 0.0 and _MAX(arr) <= 1.0:
+            return arr
+    arr = read_floats(value, n, "visibility", f"[{n}]")  # its reason (not bin, size, non-finite), or:
+    raise FrameError("visibility: expected values in 0..1")
 
 
 def _shown(value: object) -> str:
@@ -211,6 +225,7 @@ class LandmarkDecoder:
     """
 
     N = len(LANDMARKS)
+    _SHAPE = f"[{N}, 3]"  # of world and image, for their reasons (made once)
 
     def __init__(self, info: StreamInfo, *, fit: bool = False) -> None:
         if fit and info.image_size is None:
@@ -247,7 +262,7 @@ class LandmarkDecoder:
             if self.fitter is not None:
                 self.fitter.reset()
             return RotationFrame.missing(self.info, t, _client_reason(doc.get("reason"), "no person found"))
-        flat, far = _floats(doc["world"], 3 * self.N, "world", f"[{self.N}, 3]")
+        flat, far = _floats(doc["world"], 3 * self.N, "world", self._SHAPE)
         world = flat.reshape(self.N, 3)
         if far > _LANDMARK_RANGE_M:
             raise FrameError(f"world: a landmark {far:.3g} from the hip centre; expected MediaPipe world "
@@ -255,13 +270,11 @@ class LandmarkDecoder:
         vis = doc.get("visibility")
         visibility = None
         if vis is not None:
-            visibility = read_floats(vis, self.N, "visibility", f"[{self.N}]")
-            if not (visibility.min() >= 0.0 and visibility.max() <= 1.0):
-                raise FrameError("visibility: expected values in 0..1")
+            visibility = _visibility(vis, self.N)
         image = doc.get("image")
         keypoints = None
         if image is not None:
-            normalised = read_floats(image, 3 * self.N, "image", f"[{self.N}, 3]",
+            normalised = read_floats(image, 3 * self.N, "image", self._SHAPE,
                                      _IMAGE_RANGE).reshape(self.N, 3)
             keypoints = normalised * self._scale
         if self.fitter is not None:
