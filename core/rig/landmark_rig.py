@@ -55,15 +55,16 @@ LANDMARKS: tuple[str, ...] = (
 )
 _I = {name: i for i, name in enumerate(LANDMARKS)}
 _RL = ("right", "left")
-_HIPS = [_I[f"{w}_hip"] for w in _RL]
-_SHOULDERS = [_I[f"{w}_shoulder"] for w in _RL]
-_HEELS = [_I[f"{w}_heel"] for w in _RL]
-_TOES = [_I[f"{w}_foot_index"] for w in _RL]
+# index arrays, not lists: numpy converts a list index on every use (the rig's hot path)
+_HIPS = np.array([_I[f"{w}_hip"] for w in _RL])
+_SHOULDERS = np.array([_I[f"{w}_shoulder"] for w in _RL])
+_HEELS = np.array([_I[f"{w}_heel"] for w in _RL])
+_TOES = np.array([_I[f"{w}_foot_index"] for w in _RL])
 # limbs, batched in this order: right leg, left leg, right arm, left arm
-_LIMB_PARENT = [0, 0, 1, 1]  # pelvis, pelvis, torso, torso
-_LIMB_PROXIMAL = _HIPS + _SHOULDERS
-_LIMB_MIDDLE = [_I[f"{w}_knee"] for w in _RL] + [_I[f"{w}_elbow"] for w in _RL]
-_LIMB_DISTAL = [_I[f"{w}_ankle"] for w in _RL] + [_I[f"{w}_wrist"] for w in _RL]
+_LIMB_PARENT = np.array([0, 0, 1, 1])  # pelvis, pelvis, torso, torso
+_LIMB_PROXIMAL = np.concatenate([_HIPS, _SHOULDERS])
+_LIMB_MIDDLE = np.array([_I[f"{w}_knee"] for w in _RL] + [_I[f"{w}_elbow"] for w in _RL])
+_LIMB_DISTAL = np.array([_I[f"{w}_ankle"] for w in _RL] + [_I[f"{w}_wrist"] for w in _RL])
 
 #: Segments the rig outputs, in order (the names of calibrations/skeletons/mediapipe_rig.json).
 SEGMENTS: tuple[str, ...] = (
@@ -112,10 +113,12 @@ def rig_rotations(world_landmarks: ArrayLike) -> Float:
 def _rotations(lm: Float) -> Float:
     p = lm @ RIG_FROM_MEDIAPIPE.T
     hips, shoulders = p[..., _HIPS, :], p[..., _SHOULDERS, :]  # [..., 2, 3]: right, left
-    y_hint = np.stack([np.broadcast_to(UP, (*hips.shape[:-2], 3)),
-                       shoulders.sum(axis=-2) - hips.sum(axis=-2)], axis=-2)
-    z_axis = np.stack([hips[..., 0, :] - hips[..., 1, :],
-                       shoulders[..., 0, :] - shoulders[..., 1, :]], axis=-2)
+    y_hint = np.empty(hips.shape)  # pelvis: up; torso: hip centre -> shoulder centre
+    y_hint[..., 0, :] = UP
+    np.subtract(shoulders.sum(axis=-2), hips.sum(axis=-2), out=y_hint[..., 1, :])
+    z_axis = np.empty(hips.shape)
+    np.subtract(hips[..., 0, :], hips[..., 1, :], out=z_axis[..., 0, :])
+    np.subtract(shoulders[..., 0, :], shoulders[..., 1, :], out=z_axis[..., 1, :])
     trunk = _frame_from_yz(y_hint, z_axis)  # [..., 2, 3, 3]: pelvis, torso
     parents = trunk[..., _LIMB_PARENT, :, :]
     upper, lower = _limb(parents, p[..., _LIMB_PROXIMAL, :], p[..., _LIMB_MIDDLE, :], p[..., _LIMB_DISTAL, :])
@@ -135,16 +138,17 @@ def rig_confidence(visibility: ArrayLike) -> Float:
     vis = np.asarray(visibility, dtype=np.float64)
     if vis.shape[-1] != len(LANDMARKS):
         raise ValueError(f"visibility: expected shape [..., {len(LANDMARKS)}], got {list(vis.shape)}")
-    out: Float = np.clip(vis[..., _CONF_INDEX].min(axis=-1), 0.0, 1.0)
+    out: Float = np.minimum(np.maximum(vis[..., _CONF_INDEX].min(axis=-1), 0.0), 1.0)  # np.clip, cheaper
     return out
 
 
 # The helpers below run under ``rig_rotations``' errstate (NaN for degenerate input, no warning)
 # and avoid numpy's per-call overheads (this module is on the ingest's hot path): reductions by
 # method, products by fancy indexing, the same arithmetic per element.
-_NEXT, _PREV = [1, 2, 0], [2, 0, 1]
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
 # vec([k]x) = k @ _SKEW: the cross-product matrix of k, flattened
 _SKEW = np.zeros((3, 9))
+_EYE = np.eye(3)
 _SKEW[2, 1], _SKEW[1, 2], _SKEW[0, 5] = -1.0, 1.0, -1.0
 _SKEW[2, 3], _SKEW[1, 6], _SKEW[0, 7] = 1.0, -1.0, 1.0
 
@@ -171,7 +175,10 @@ def _dot(a: Float, b: Float) -> Float:
 
 
 def _columns(x: Float, y: Float, z: Float) -> Float:
-    return np.stack([x, y, z], axis=-1)
+    """``np.stack([x, y, z], axis=-1)`` (of equal shapes) without its per-call overhead."""
+    out = np.empty((*x.shape, 3))
+    out[..., 0], out[..., 1], out[..., 2] = x, y, z
+    return out
 
 
 def _frame_from_yz(y_hint: ArrayLike, z: Float) -> Float:
@@ -187,7 +194,7 @@ def _swing(a: Float, b: Float) -> Float:
     k = _cross(a, b)
     c = _dot(a, b)[..., None]
     K = (k @ _SKEW).reshape((*k.shape[:-1], 3, 3))
-    return np.eye(3) + K + (K @ K) / np.where(1.0 + c > _EPS, 1.0 + c, np.nan)
+    return _EYE + K + (K @ K) / np.where(1.0 + c > _EPS, 1.0 + c, np.nan)
 
 
 def _zero_twist(parent: Float, y: Float) -> Float:
@@ -229,5 +236,5 @@ def _unit_or_zero(v: Float) -> Float:
 
 
 def _smoothstep(x: Float) -> Float:
-    x = np.clip(x, 0.0, 1.0)
+    x = np.minimum(np.maximum(x, 0.0), 1.0)  # np.clip, without its per-call overhead (NaN stays NaN)
     return x * x * (3.0 - 2.0 * x)

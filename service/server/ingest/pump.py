@@ -292,13 +292,17 @@ def _rig(inputs: list[LandmarkInput]) -> list[RotationFrame | str]:
     whole = cast(list[bool], ok.all(axis=1).tolist())
     seen = [j for j, x in enumerate(inputs) if x.visibility is not None]
     confidence: list[Float | None] = [None] * len(inputs)
-    if seen:  # the segments' confidence of every frame in one call too
+    if len(seen) == len(inputs):  # the segments' confidence of every frame in one call too
+        confidence = list(rig_confidence(np.array([x.visibility for x in inputs])))
+    elif seen:
         for j, c in zip(seen, rig_confidence(np.array([inputs[j].visibility for j in seen])), strict=True):
             confidence[j] = c
     out: list[RotationFrame | str] = []
-    for j, x in enumerate(inputs):
+    rotations = list(R)  # the frames' views of R at once
+    for j, x in enumerate(inputs):  # ``x.frame(R[j], confidence[j])``, made here: once per frame
         if whole[j]:
-            out.append(x.frame(R[j], confidence[j]))
+            out.append(RotationFrame(info=x.info, t=x.t, R=rotations[j], root=None, keypoints=x.keypoints,
+                                     confidence=confidence[j]))
         else:
             out.append(degenerate_reason(np.flatnonzero(~ok[j])))
     return out
