@@ -17,6 +17,7 @@ repetition count and the keypoint layout.
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -25,11 +26,11 @@ from typing import Protocol
 
 import numpy as np
 
-from core.analysis.repetitions import RepetitionCounter, RepetitionSpec, flexion_channels, flexion_signal
+from core.analysis.repetitions import RepetitionCounter, RepetitionSpec, flexion_channels
 from core.extractor import AngleExtractor, AngleFrame
 from core.filters import FilterInfo, FilterSpec
 from core.tables import Table, load_table
-from service.frames import RotationFrame, StreamInfo
+from service.frames import Float, RotationFrame, StreamInfo
 from service.server.broadcast import Broadcaster
 from service.server.protocol import EncodedFrame, encode_frame, hello_message
 from service.shm.ring_buffer import RingReader
@@ -99,6 +100,14 @@ class StreamExtractor:
         return raw, self.filtered.update(frame.R, frame.t, frame.root)
 
 
+def _flexion(angles: Float, indices: tuple[int, ...]) -> float:
+    """``float(flexion_signal(angles, indices))`` for one frame's ``angles [K]`` (the same mean,
+    the same arithmetic), without its array steps: once per frame of every stream."""
+    values = (angles if type(angles) is np.ndarray else np.asarray(angles, dtype=np.float64)).tolist()
+    kept = [v for v in (values[i] for i in indices) if math.isfinite(v)]
+    return math.fsum(kept) / len(kept) if kept else math.nan
+
+
 class LiveStream:
     """One stream (``id``) read from a ring by ``reader`` (see module docstring), or fed frame by
     frame through ``process`` (ingest connections: ``reader`` None, no pump task).
@@ -162,25 +171,30 @@ class LiveStream:
             self._announce(frame.info)
             angles = None
         raw, filtered = ex.update(frame) if angles is None else angles
-        self._rate.append(frame.t)
-        if self._hello_outdated():
+        t = frame.t
+        self._rate.append(t)
+        # the hello's check, its common case inline: the rate known, the filter's info the same object
+        if (self._hello_rate is None or ex.filtered is None
+                or ex.filtered.filter_info() is not self._hello_filter) and self._hello_outdated():
             self._send_hello(frame.info, relayout=False)
-        if self._rep_channels and filtered.valid:
-            self.reps.update(frame.t, float(flexion_signal(filtered.angles, self._rep_channels)))
-        now = time.monotonic()
-        age = (now - frame.t) * 1e3 if self.monotonic_clock else None
+        chans = self._rep_channels
+        if chans and filtered.valid:
+            self.reps.update(t, _flexion(filtered.angles, chans))
+        age = (time.monotonic() - t) * 1e3 if self.monotonic_clock else None
         kp = frame.keypoints
         if kp is not None and kp.shape != (self._kp_count, 3):
             kp = None  # not the layout the hello announced
+        broadcaster = self.broadcaster
         encoded = encode_frame(filtered, seq=self.seq, sent_ms=time.time_ns() // 1_000_000, age_ms=age,
-                               reps=self.reps.count, json_too=self.broadcaster.wants_json,
+                               reps=self.reps.count, json_too=broadcaster.wants_json,
                                with_keypoints=self._kp_count is not None, keypoints=kp)
-        self.broadcaster.publish(encoded)
+        broadcaster.publish(encoded)
         for outlet in self.outlets:
             outlet.frame(encoded)
         live = LiveFrame(seq=self.seq, rotation=frame, raw=raw, filtered=filtered)
-        for listener in list(self.listeners):
-            listener(live)
+        if self.listeners:
+            for listener in list(self.listeners):
+                listener(live)
         self.seq += 1
         self.frames_in += 1
         self.process_s.append(time.perf_counter() - start)

@@ -139,7 +139,7 @@ def encode_frame(frame: AngleFrame, *, seq: int, sent_ms: int, age_ms: float | N
     """
     angles = frame.angles
     data = (angles.astype("<f4") if type(angles) is np.ndarray else np.asarray(angles, dtype="<f4")).tobytes()
-    implausible = list(frame.implausible)
+    implausible = frame.implausible  # a tuple: msgpack and json write it as the list it is
     doc: dict[str, Any] = {
         "type": "frame", "seq": seq, "t": float(frame.t), "sent_ms": sent_ms, "age_ms": age_ms,
         "valid": bool(frame.valid), "reason": frame.reason, "reps": reps, "angles": data,
