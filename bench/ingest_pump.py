@@ -8,10 +8,11 @@ cache, each stream from its own offset in the clip, 30 Hz), each with one viewer
 takes every message at once (a send coroutine that completes without suspending, as a writable
 socket's does). Each round offers ``--batch`` streams' next frame (round robin) and runs one
 ``FramePump._process`` over them, as the pump's task does for a batch. Printed: the wall-clock
-microseconds per frame of the whole round and of each stage (``FramePump.stage_s``), the best of
-``--repeat`` passes (the machine is shared: read ratios measured in the same run, note the load
-average printed). ``--baseline DIR``: the same measurement on another checkout first, in a
-child process, so both figures come from one run.
+microseconds per frame of the whole round and of each stage (``FramePump.stage_s``), and
+``decode``: the thread CPU of ``LandmarkDecoder.check`` per message (done before the rounds, not
+in ``cpu``); each figure the best of ``--repeat`` passes (the machine is shared: read ratios
+measured in the same run, note the load average printed). ``--baseline DIR``: the same
+measurement on another checkout first, in a child process, so both figures come from one run.
 """
 
 from __future__ import annotations
@@ -77,22 +78,31 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
 
         nxt = 0
 
-        def batch() -> list[tuple[Slot, int, Any]]:
+        def messages() -> list[tuple[LandmarkDecoder, Slot, int, bytes]]:
             nonlocal nxt
-            taken = []
+            out = []
             for _ in range(args.batch):
                 i = nxt % args.streams
                 nxt += 1
                 decoder, slot = streams[i]
+                out.append((decoder, slot, k[i], message(i)))
+            return out
+
+        def checked(round_: list[tuple[LandmarkDecoder, Slot, int, bytes]]) -> list[tuple[Slot, int, Any]]:
+            taken = []
+            for decoder, slot, seq, msg in round_:
                 with contextlib.suppress(FrameError):  # a frame the decoder refuses: not offered
-                    taken.append((slot, k[i], decoder.check(message(i))))
+                    taken.append((slot, seq, decoder.check(msg)))
             return taken
 
         for _ in range(-(-40 * args.streams // args.batch)):  # every stream built, its filter settled
-            await pump._process(batch())
+            await pump._process(checked(messages()))
         best: dict[str, float] | None = None
         for _ in range(args.repeat):
-            rounds = [batch() for _ in range(args.rounds)]
+            sent = [messages() for _ in range(args.rounds)]
+            decode = time.thread_time()
+            rounds = [checked(r) for r in sent]
+            decode = time.thread_time() - decode
             frames = sum(len(r) for r in rounds)
             before = dict(pump.stage_s)
             f0 = pump.frames
@@ -106,10 +116,11 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
                 prof.disable()
             done = pump.frames - f0
             got = {"cpu": cpu / done * 1e6, "total": total / done * 1e6,
-                   **{s: (pump.stage_s[s] - before[s]) / done * 1e6 for s in pump.stage_s}}
+                   **{s: (pump.stage_s[s] - before[s]) / done * 1e6 for s in pump.stage_s},
+                   "decode": decode / sum(len(r) for r in sent) * 1e6}
             assert done == frames, (done, frames)
-            if best is None or got["cpu"] < best["cpu"]:
-                best = got
+            # each figure's best pass (the machine is shared: a pass's load shows in its stages)
+            best = got if best is None else {key: min(v, got[key]) for key, v in best.items()}
         assert best is not None
         for task in senders:
             task.cancel()
