@@ -117,6 +117,15 @@ async def publisher(url: str, frames: int, burst: int, *, replies_off: bool = Tr
     return result
 
 
+def publish_all(sync: redis.Redis, channels: list[str], frames: int) -> None:
+    """``frames`` messages round the ``channels``, pipelined 500 at a time (the relays' load)."""
+    for start in range(0, frames, 500):
+        pipe = sync.pipeline(transaction=False)
+        for j in range(start, min(start + 500, frames)):
+            pipe.publish(channels[j % len(channels)], MESSAGE)
+        pipe.execute()
+
+
 async def relay(url: str, frames: int, parser: type[Any]) -> tuple[float, float]:
     """CPU per message of the relay's read loop before (``get_message``) with reply parser ``parser``."""
     c = aioredis.Redis.from_url(url, socket_timeout=2.0, socket_connect_timeout=2.0, health_check_interval=5,
@@ -126,15 +135,8 @@ async def relay(url: str, frames: int, parser: type[Any]) -> tuple[float, float]
     await sub.subscribe(*channels)
     sync = redis.Redis.from_url(url, socket_timeout=10.0)
 
-    def publish() -> None:
-        for start in range(0, frames, 500):
-            pipe = sync.pipeline(transaction=False)
-            for j in range(start, min(start + 500, frames)):
-                pipe.publish(channels[j % 50], MESSAGE)
-            pipe.execute()
-
     t0, c0 = time.perf_counter(), time.thread_time()
-    publisher_done = asyncio.get_running_loop().run_in_executor(None, publish)
+    publisher_done = asyncio.get_running_loop().run_in_executor(None, publish_all, sync, channels, frames)
     got = 0
     while got < frames:
         message = await sub.get_message(ignore_subscribe_messages=True, timeout=0.05)
@@ -166,15 +168,8 @@ async def bus_relay(url: str, frames: int) -> tuple[float, float]:
     while sum(n for _, n in sync.pubsub_numsub(*channels)) < 50:
         await asyncio.sleep(0.01)
 
-    def publish() -> None:
-        for start in range(0, frames, 500):
-            pipe = sync.pipeline(transaction=False)
-            for j in range(start, min(start + 500, frames)):
-                pipe.publish(channels[j % 50], MESSAGE)
-            pipe.execute()
-
     t0, c0 = time.perf_counter(), time.thread_time()
-    publisher_done = asyncio.get_running_loop().run_in_executor(None, publish)
+    publisher_done = asyncio.get_running_loop().run_in_executor(None, publish_all, sync, channels, frames)
     while bus.relayed < frames:
         await asyncio.sleep(0.001)
     result = (time.thread_time() - c0) / frames, time.perf_counter() - t0
