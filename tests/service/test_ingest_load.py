@@ -310,21 +310,6 @@ def test_headroom_prices_a_stream_at_the_pumps_marginal_cost() -> None:
     assert idle.cost(4) == pytest.approx(0.05) and idle.cost(0) == cfg.default_cost
 
 
-def test_a_core_already_over_the_ceiling_refuses_even_the_always_admitted_streams() -> None:
-    """``saturated`` (what ``IngestHub.admission`` asks below ``min_ingest_streams``): nothing
-    before the sampler has two samples or while ``busy`` is within ``max_busy``; a reason once the
-    core is over it (a few body-model fit streams fill a core well before the eighth)."""
-    clocks = FakeClocks()
-    room = Headroom(HeadroomConfig(max_busy=0.85), cpu_clock=clocks.cpu)
-    assert room.saturated() is None  # not measured yet
-    clocks.run(room, 1.0, busy=0.6, work=0.0)
-    assert room.saturated() is None and room.refused == 0
-    clocks.run(room, 1.1, busy=0.95, work=0.0)
-    reason = room.saturated()
-    assert reason is not None and "95 % busy" in reason and "limit 85 %" in reason, reason
-    assert room.refused == 1
-
-
 def test_headroom_refuses_while_frames_wait_too_long_in_the_server() -> None:
     """With CPU to spare, a stream is still refused while the pump's frames wait longer than
     ``max_wait_ms`` (a shared or slower core), and admitted again once they do not."""

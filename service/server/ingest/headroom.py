@@ -152,16 +152,6 @@ class Headroom:
             return average
         return min(average, cfg.overhead * work / streams)
 
-    def saturated(self) -> str | None:
-        """Why the core is already full (``busy`` over ``max_busy``), or None: what refuses even the
-        streams admitted without a verdict (``IngestConfig.min_ingest_streams``), whose cost may be
-        far above a rig stream's (the body-model fit: about 15 % of a core each at 30 Hz)."""
-        busy = self.busy()
-        if busy is None or busy <= self.config.max_busy:
-            return None
-        return self._refuse(f"ingest is at capacity: the server is {100 * busy:.0f} % busy (limit "
-                            f"{100 * self.config.max_busy:.0f} %); try again later")
-
     def verdict(self, streams: int, now: float | None = None) -> str | None:
         """None when one more stream fits beside ``streams`` open ones, else why not (the reason a
         refused client gets); an admission is counted for the projection. ``now``: the loop's

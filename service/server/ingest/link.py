@@ -79,9 +79,9 @@ class IngestConfig:
     ``max_message_bytes`` applies to every ingest message, hello included; ``max_camera_bytes``
     to every camera message. ``max_ingest_streams`` is a hard cap; below it a new ingest stream is
     admitted while the replica has headroom (``headroom``: ``ingest.headroom``), the first
-    ``min_ingest_streams`` unless the core is already over the ceiling. uvicorn's own
-    ``ws_max_size`` must be at least the larger of the two (``ws_max_size`` below): uvicorn closes
-    a bigger message itself, with 1009, before the application sees it.
+    ``min_ingest_streams`` always. uvicorn's own ``ws_max_size`` must be at least the larger of the
+    two (``ws_max_size`` below): uvicorn closes a bigger message itself, with 1009, before the
+    application sees it.
     """
 
     max_message_bytes: int = 64 * 1024
@@ -178,18 +178,15 @@ class IngestHub:
 
     def admission(self) -> str | None:
         """Why a new ingest stream is refused now (1013, "at capacity"), or None to admit it: the
-        hard cap, then, beyond ``min_ingest_streams``, the replica's measured headroom; below it
-        only a core already over its ceiling refuses (``Headroom.saturated``)."""
+        hard cap, then, beyond ``min_ingest_streams``, the replica's measured headroom."""
         cfg, count = self.config, self.ingest_count()
         self.headroom.config = cfg.headroom  # the config may have been replaced since
         self.headroom.start()
         if count >= cfg.max_ingest_streams:
             return f"ingest streams are at capacity ({cfg.max_ingest_streams}); try again later"
-        if count < cfg.min_ingest_streams:  # admitted unless the core is already full
-            full = self.headroom.saturated()
-            if full is None:
-                self.headroom.verdict(count)  # counted for the projection, never refused
-            return full
+        if count < cfg.min_ingest_streams:
+            self.headroom.verdict(count)  # counted for the projection, never refused
+            return None
         return self.headroom.verdict(count)
 
     async def claim(self, name: str | None, prefix: str) -> str:
