@@ -11,7 +11,8 @@ Terms (each a residual divided by its standard deviation, so the cost is a sum o
 - joint limits: a soft hinge outside each DOF's anatomical range (``calibrations/joint_limits.json``);
 - continuity: the joint angles and root against a prior pose (the previous frame's solution
   when live, a smoothed trajectory offline);
-- the lumbar joint toward zero (see ``core.bodyfit.skeleton`` on the trunk-tilt split).
+- the lumbar joint toward zero (see ``core.bodyfit.skeleton`` on the trunk-tilt split);
+- opt-in: hip adduction and rotation toward zero (``FitSettings.sigma_hip_adduction_deg``).
 """
 
 from __future__ import annotations
@@ -45,6 +46,8 @@ _SPREAD = np.array([LANDMARK_SPREAD[lm] for lm, _, _ in MARKERS])
 _RELATIVE_SIGMA = _SPREAD / _SPREAD.mean()
 _LUMBAR = [k for k, d in enumerate(DOFS) if d.channel in ("lumbar_extension", "lumbar_bending")]
 _LUMBAR_X = [6 + k for k in _LUMBAR]
+_HIP_ADD = [k for k, d in enumerate(DOFS) if d.channel.startswith("hip_adduction_")]
+_HIP_ROT = [k for k, d in enumerate(DOFS) if d.channel.startswith("hip_rotation_")]
 _DIAG = (np.arange(N_DOF), np.arange(N_DOF))
 _EMPTY = np.zeros(0)
 _M = {lm: i for i, (lm, _, _) in enumerate(MARKERS)}
@@ -94,6 +97,12 @@ class FitSettings:
     sigma_step_deg: float = 15.0  # joint-angle change per 1/30 s from the prior pose
     sigma_step_m: float = 0.05  # root translation change per 1/30 s
     sigma_lumbar_deg: float = 3.0
+    #: hip adduction and hip rotation toward zero (deg; None, the default: no prior). Opt-in:
+    #: 20 deg on adduction moves cam01's hip flexion below the naive formulas' but biases a
+    #: still 25 deg abduction seen from the side by 1.9 deg (the stick figures' 1 deg fails),
+    #: and no sigma does both (docs/bodyfit.md, "The hips' pose prior")
+    sigma_hip_adduction_deg: float | None = None
+    sigma_hip_rotation_deg: float | None = None
     #: a standing foot's heel and toe against their contact targets (offline, ``core.bodyfit.contact``)
     sigma_contact_m: float = 0.02
     #: beyond this distance (m) from its target a standing foot is pulled with a constant force
@@ -185,6 +194,12 @@ class Terms:
             self.inv_sig_w[_LEGS, :2] = 0.0
         self.sig_limit = math.radians(settings.sigma_limit_deg)
         self.sig_lumbar = math.radians(settings.sigma_lumbar_deg)
+        #: the hips' pose prior: DOF indices and 1 / sigma (rad) of each
+        hip = [(k, sigma) for dofs, sigma in ((_HIP_ADD, settings.sigma_hip_adduction_deg),
+                                              (_HIP_ROT, settings.sigma_hip_rotation_deg))
+               if sigma is not None for k in dofs]
+        self.hip_idx = np.array([k for k, _ in hip], dtype=np.int64)
+        self.hip_inv = np.array([1.0 / math.radians(sigma) for _, sigma in hip])
         self.inv_step = np.zeros(N_DOF)
         if prior is not None:
             scale = max(prior.dt * 30.0, 1e-3) ** 0.5  # a random walk: sigma grows with sqrt(dt)
@@ -275,7 +290,8 @@ class Terms:
 
     def _diagonal(self, pose: Pose) -> tuple[Float, Float]:
         """The priors as ``r [3, N_DOF]`` with diagonal Jacobians ``d [3, N_DOF]``: joint
-        limits, the lumbar prior and continuity (zero rows where a term does not apply)."""
+        limits, the lumbar (and opt-in hip) prior and continuity (zero rows where a term does
+        not apply)."""
         r, d = np.zeros((3, N_DOF)), np.zeros((3, N_DOF))
         q = pose.q
         over, under = q > self.hi, q < self.lo
@@ -283,6 +299,9 @@ class Terms:
         d[0, 6:] = (over | under) / self.sig_limit
         r[1, _LUMBAR_X] = q[_LUMBAR] / self.sig_lumbar
         d[1, _LUMBAR_X] = 1.0 / self.sig_lumbar
+        if self.hip_idx.size:  # the lumbar row: the hips' DOFs are other columns
+            r[1, 6 + self.hip_idx] = q[self.hip_idx] * self.hip_inv
+            d[1, 6 + self.hip_idx] = self.hip_inv
         if self.prior is not None:
             prior = self.prior.pose
             r[2, :3] = matrix_to_rotvec(pose.R_root @ prior.R_root.T)
