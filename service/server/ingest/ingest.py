@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections.abc import Coroutine, Generator
+from typing import Any, Generic, TypeVar, cast
 
 from fastapi import APIRouter, WebSocket
 
@@ -60,6 +62,7 @@ from service.server.sessions.recording import request_finish
 __all__ = ["router", "serve_ingest"]
 
 log = logging.getLogger("jointangles.ingest")
+T = TypeVar("T")
 
 router = APIRouter()
 
@@ -109,7 +112,7 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
 
     async def receive_loop() -> Outcome:
         while True:
-            message = await receive_message(websocket, cfg.max_message_bytes)
+            message, buffered = await _receive(receive_message(websocket, cfg.max_message_bytes))
             if message is None or isinstance(message, tuple):
                 return message
             seq = link.received
@@ -134,9 +137,8 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
             link.repaired = decoder.repaired
             assert link.slot is not None
             hub.pump.offer(link.slot, seq, checked)  # latest wins: a frame still waiting is skipped
-            # messages already buffered are received without suspending: let the senders (ours
-            # and every other connection's) run between frames of a client that sends a backlog
-            await asyncio.sleep(0)
+            if buffered:  # received without suspending: let the senders (ours and every other
+                await asyncio.sleep(0)  # connection's) run between frames of a client's backlog
 
     try:
         await websocket.send_text(ready_message(setup.kind, stream, setup.info, setup.table,
@@ -150,3 +152,43 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
         stream.broadcaster.unsubscribe(sub)
         hub.unregister(link, stream)
         log.info("ingest %s closed: %d frames, %d rejected", stream_id, link.accepted, link.rejected)
+
+
+
+async def _receive(coro: Coroutine[Any, Any, T]) -> tuple[T, bool]:
+    """``(await coro, whether it completed without suspending)``: a message that was already
+    buffered is received without the event loop running anything else, one that had to be
+    waited for only after the loop ran what was ready; so the receive loop yields after the
+    first kind only (one loop turn less per frame of a client that sends in real time)."""
+    try:
+        yielded = coro.send(None)
+    except StopIteration as done:
+        return cast(T, done.value), True
+    return await _Resumed(coro, yielded), False
+
+
+class _Resumed(Generic[T]):
+    """The rest of a coroutine that suspended on its first step: awaiting this resumes it in the
+    awaiting task (the future it yielded goes to the task, a cancellation into the coroutine)
+    and gives its result (``broadcast._Rest``, with the result)."""
+
+    __slots__ = ("coro", "yielded")
+
+    def __init__(self, coro: Coroutine[Any, Any, T], yielded: Any) -> None:
+        self.coro, self.yielded = coro, yielded
+
+    def __await__(self) -> Generator[Any, Any, T]:
+        coro, value = self.coro, self.yielded
+        while True:
+            try:
+                received = yield value
+            except BaseException as exc:  # the task's cancellation: into the coroutine
+                try:
+                    value = coro.throw(exc)
+                except StopIteration as done:
+                    return cast(T, done.value)
+            else:
+                try:
+                    value = coro.send(received)
+                except StopIteration as done:
+                    return cast(T, done.value)
