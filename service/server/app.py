@@ -51,6 +51,12 @@ from service.store import NotFoundError, SessionStateError, Store, StoreUnavaila
 __all__ = ["LIVE_STREAM", "create_app"]
 
 log = logging.getLogger("jointangles")
+#: The garbage collector's youngest-generation threshold once started (CPython's default: 700).
+#: A round of the ingest pump holds a few thousand short-lived objects at once (its frames, their
+#: angle frames, encodings), freed by reference counting when it ends: at 700 nearly every round
+#: set off a collection (about 24 a second at 150 patients, 0.9 ms each, and with them full
+#: collections of 50 ms), 4 % of the server's CPU; at this, none in 10 s of 150 patients.
+GC_YOUNG = 10_000
 
 
 def create_app(*, settings: Settings, store: Store, source: WorkerConfig,
@@ -106,9 +112,13 @@ async def _start(rt: Runtime) -> None:
     rt.tasks.append(asyncio.create_task(keep_leases(rt), name="leases"))  # renew ours, sweep the dead's
     # Everything loaded so far (FastAPI, numpy, scipy, tables: ~120k objects) lives as long as the
     # process. Freezing it keeps full garbage collections short: unfrozen, they paused the loop
-    # for up to 108 ms with 200 clients and every client lost the frames of that pause.
+    # for up to 108 ms with 200 clients and every client lost the frames of that pause. Then
+    # collections only every GC_YOUNG objects that outlive their round (reference cycles are
+    # still found, a little later).
     gc.collect()
     gc.freeze()
+    young, *older = gc.get_threshold()
+    gc.set_threshold(max(young, GC_YOUNG), *older)
 
 
 def api_only(rt: Runtime) -> bool:
