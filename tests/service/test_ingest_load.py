@@ -34,7 +34,7 @@ from service.server.ingest.decoders import LandmarkDecoder
 from service.server.ingest.headroom import Headroom, HeadroomConfig
 from service.server.ingest.hello import parse_hello
 from service.server.ingest.link import IngestConfig
-from service.server.ingest.pump import MAX_AGE_S, QUEUE, FramePump, Slot
+from service.server.ingest.pump import MAX_AGE_S, QUEUE, WARM_FRAMES, FramePump, Slot
 from service.server.live import LiveStream, StreamExtractor
 from service.server.protocol import decode_frame
 from service.server.settings import Settings
@@ -140,6 +140,39 @@ def test_one_batch_rigs_every_stream_as_one_at_a_time_would() -> None:
         np.testing.assert_allclose(many.R, one.R, atol=1e-12)
 
 
+def test_the_pumps_steady_clocks_leave_out_a_streams_first_frames_and_stop_when_it_closes() -> None:
+    """``steady_work_s`` and ``steady_streams_s`` (admission's price of a started stream): nothing
+    for a stream's first ``WARM_FRAMES`` frames (its start-up); then its frames' time and its
+    stream-seconds, which grow with the wall clock while it is open and stop when it closes."""
+    async def scenario() -> dict[str, float]:
+        decoder, stream = _landmark_stream()
+        pump = FramePump()
+        slot = pump.open(Slot(stream=stream, fit=None, reject=lambda s, r: None, processed=lambda _: None))
+        figure = stick_figure()
+        out: dict[str, float] = {}
+        for k in range(2 * WARM_FRAMES + 3):
+            if k == WARM_FRAMES - 1:
+                out["warm work"], out["warm streams"] = pump.steady_work_s(), pump.steady_streams_s()
+            pump.offer(slot, k, decoder.check(landmark_frame(1.0 + k / 30, figure)))
+            await asyncio.sleep(0.03)
+        started = time.monotonic() - (WARM_FRAMES + 4) * 0.03  # about when the 5th frame was processed
+        out["work"], out["streams"] = pump.steady_work_s(), pump.steady_streams_s()
+        out["since"] = time.monotonic() - started
+        pump.close(slot)
+        out["closed"] = pump.steady_streams_s()
+        await asyncio.sleep(0.1)
+        out["later"] = pump.steady_streams_s()
+        out["frames"] = pump.frames
+        return out
+
+    out = in_thread(scenario())
+    assert out["frames"] == 2 * WARM_FRAMES + 3
+    assert out["warm work"] == 0.0 and out["warm streams"] == 0.0
+    assert 0.0 < out["work"] < sum((0.1,) * (WARM_FRAMES + 3))  # its last frames' time, each < 0.1 s
+    assert 0.0 < out["streams"] <= out["since"] + 0.05
+    assert out["later"] == out["closed"] >= out["streams"]
+
+
 # -- over a real server ---------------------------------------------------------------------------
 
 def make_app(data_dir: Path, config: IngestConfig) -> tuple[FastAPI, SqliteStore]:
@@ -240,15 +273,54 @@ def test_without_headroom_a_new_stream_is_refused_at_capacity_and_the_first_keep
                 break
 
 
+FLOOR = IngestConfig(ack_interval_s=0.2,
+                     headroom=HeadroomConfig(max_own=1e-6, max_lag_ms=1e6, max_wait_ms=1e6))
+
+
+@pytest.mark.parametrize("served", [FLOOR], indirect=True)
+def test_below_the_minimum_a_stream_is_refused_once_the_open_streams_own_price_fills_the_core(
+        served: tuple[str, FastAPI]) -> None:
+    """Below ``min_ingest_streams`` (8) only the streams' own measured price refuses: the first is
+    admitted, and once its frames have priced it (any price is over this ceiling) the second is
+    closed with 1013, the reason giving the price; the first goes on."""
+    addr, app = served
+    hub = app.state.ingest
+    figure = stick_figure()
+    with connect(f"ws://{addr}/ws/ingest") as first:
+        first.send(json.dumps(RIG_HELLO))
+        assert json.loads(first.recv(timeout=30))["type"] == "ready"
+        k = 0
+
+        def priced() -> bool:
+            nonlocal k
+            first.send(landmark_frame(1.0 + k / 30, figure))
+            k += 1
+            return hub.headroom.stream_price() is not None
+
+        wait_for(priced, 20, "the first stream's price")
+        with connect(f"ws://{addr}/ws/ingest") as second:
+            error = next_text(second, "error")
+            code, reason = closed_with(second)
+        assert code == 1013 and "1 streams at" in reason and "with this stream" in reason, (code, reason)
+        assert "at capacity" in error["reason"] and error["seq"] is None
+        assert hub.headroom.refused == 1 and hub.pump.steady_work_s() > 0
+        first.send(landmark_frame(1.0 + k / 30, figure))
+        while True:
+            message = first.recv(timeout=10)
+            if isinstance(message, bytes) and decode_frame(message)["type"] == "frame":
+                break
+
+
 # -- units ------------------------------------------------------------------------------------
 
 class FakeClocks:
     """Test double for the headroom's clocks: the loop's time (``record``'s and ``verdict``'s
-    ``now``), the CPU (``time.process_time``) and the pump's work (``FramePump.work_s``), advanced
-    by the test at a set busy fraction and work rate."""
+    ``now``), the CPU (``time.process_time``), the pump's work (``FramePump.work_s``) and its
+    steady clocks (``steady_work_s``, ``steady_streams_s``), advanced by the test at a set busy
+    fraction, work rate, started streams and price per started stream."""
 
     def __init__(self) -> None:
-        self.now = self.cpu_s = self.work_s = 0.0
+        self.now = self.cpu_s = self.work_s = self.steady_work_s = self.steady_streams_s = 0.0
 
     def cpu(self) -> float:
         return self.cpu_s
@@ -256,14 +328,24 @@ class FakeClocks:
     def work(self) -> float:
         return self.work_s
 
-    def run(self, room: Headroom, seconds: float, busy: float, work: float) -> None:
-        """``seconds`` of samples, every ``interval_s``, at ``busy`` of a core and ``work`` s/s."""
+    def steady_work(self) -> float:
+        return self.steady_work_s
+
+    def steady_streams(self) -> float:
+        return self.steady_streams_s
+
+    def run(self, room: Headroom, seconds: float, busy: float, work: float, *, started: int = 0,
+            price: float = 0.0, lag_ms: float = 0.0) -> None:
+        """``seconds`` of samples, every ``interval_s``, at ``busy`` of a core and ``work`` s/s,
+        with ``started`` streams past their start-up at ``price`` of a core each."""
         step = room.config.interval_s
         for _ in range(round(seconds / step)):
             self.now += step
             self.cpu_s += busy * step
             self.work_s += work * step
-            room.record(self.now)
+            self.steady_work_s += started * price * step
+            self.steady_streams_s += started * step
+            room.record(self.now, lag_ms)
 
 
 def _admitted(room: Headroom, clocks: FakeClocks, streams: int, tries: int) -> list[str | None]:
@@ -308,6 +390,42 @@ def test_headroom_prices_a_stream_at_the_pumps_marginal_cost() -> None:
     idle = Headroom(cfg, cpu_clock=clocks.cpu, work_clock=clocks.work)  # streams open, no frame yet
     clocks.run(idle, 1.0, busy=0.2, work=0.0)
     assert idle.cost(4) == pytest.approx(0.05) and idle.cost(0) == cfg.default_cost
+
+
+def _own_room(config: HeadroomConfig, clocks: FakeClocks) -> Headroom:
+    return Headroom(config, cpu_clock=clocks.cpu, work_clock=clocks.work, wait_probe=lambda window: 0.0,
+                    steady_work_clock=clocks.steady_work, steady_streams_clock=clocks.steady_streams)
+
+
+def test_the_first_streams_are_refused_once_their_own_price_would_fill_the_core() -> None:
+    """``own_verdict`` (below ``min_ingest_streams``): 3 body-model fit streams at 14 % of a core
+    each; a 5th (4 open) fits under 75 % (70 %), a 6th (5 open, 84 %) does not, even though the
+    process reads only 50 % busy; a stream that starts without a price (under 0.1 stream-seconds
+    in the window) is admitted whatever is open, and the first always is."""
+    cfg = HeadroomConfig(max_busy=0.85, max_own=0.75)
+    clocks = FakeClocks()
+    room = _own_room(cfg, clocks)
+    clocks.run(room, 0.3, busy=0.5, work=0.4, started=0)
+    assert room.stream_price() is None and room.own_verdict(7, now=clocks.now) is None  # not priced yet
+    clocks.run(room, 1.0, busy=0.5, work=0.45, started=3, price=0.14)
+    assert room.stream_price() == pytest.approx(0.14)
+    assert room.own_verdict(4, now=clocks.now) is None
+    reason = room.own_verdict(5, now=clocks.now)
+    assert reason is not None and "5 streams at 14 %" in reason and "84 % with this stream" in reason, reason
+    assert "limit 75 %" in reason and room.refused == 1
+    assert room.own_verdict(0, now=clocks.now) is None and room.refused == 1
+
+
+def test_a_process_busy_for_other_reasons_still_admits_the_first_streams() -> None:
+    """Another replica in the same process (or a start-up, a garbage collection) shows in ``busy``
+    and the loop's lag, which refuse the full verdict; the first streams are priced by this hub's
+    own pump only (rig streams, 1 % of a core each), so they are admitted."""
+    clocks = FakeClocks()
+    room = _own_room(HeadroomConfig(max_busy=0.85, max_own=0.75, max_lag_ms=50), clocks)
+    clocks.run(room, 1.0, busy=0.98, work=0.02, started=2, price=0.01, lag_ms=120.0)
+    assert room.verdict(2, now=clocks.now) is not None  # lag and busy: beyond the minimum, refused
+    assert [room.own_verdict(n, now=clocks.now) for n in range(8)] == [None] * 8
+    assert room.refused == 1
 
 
 def test_headroom_refuses_while_frames_wait_too_long_in_the_server() -> None:

@@ -39,6 +39,26 @@ timed a frame, the price is ``busy / streams``, or ``default_cost`` while no str
 The price matters only for the admissions not yet felt: the ceiling and the wait are what bound
 the admitted streams' latency (docs/scaling.md "Ingest admission"); the lag guard covers a loop
 that stalls. A refused stream is closed with 1013 and may try again later (docs/protocol.md).
+
+**The first streams** (``IngestConfig.min_ingest_streams``, 8) skip that verdict, but not their
+own measured cost (``own_verdict(streams)``): refuse when ``streams + 1`` streams at the
+**stream price** exceed ``max_own`` (0.75 of a core: ``max_busy`` less the replica's load outside
+the pump, which this rule does not read: the replay stream, the sockets, the checks, the sampler,
+5-10 % of a core in bench/ingest.py). The stream price (``stream_price``) is the pump's seconds per
+second per started stream over the window: ``steady_work_clock`` (``FramePump.steady_work_s``, the
+time of the frames of streams past their first few, ``pump.WARM_FRAMES``) over
+``steady_streams_clock`` (``FramePump.steady_streams_s``, those streams' stream-seconds); None,
+and the stream admitted, until the window holds 0.1 stream-seconds of them. The body-model fit is
+one of the pump's timed stages (``fit``), so a fit stream's price is what it costs: about 12 % of
+a core at 30 Hz (4 ms a frame), where eight exceed a core; a rig stream costs about 1 %, so the
+rule never binds on the rig path. It reads no process-wide figure: another replica in the same
+process, a start-up, a garbage collection (which ``busy``, the lag and the wait show) never
+refuse a first stream; the rule before, ``busy`` over the ceiling, did (docs/scaling.md "Ingest
+admission"). A stream's first frames are left out because they are its start-up, not its load
+(30-120 ms: extractors built, the fit's first solve, the process's lazy imports), and the open
+streams not yet priced count at the others' price: in a ramp of fit streams the window's
+average work would admit most of them before the first was felt. The socket's and the checks'
+share (``overhead``) is left out: 0.1 ms of a fit frame's 4.
 """
 
 from __future__ import annotations
@@ -54,7 +74,8 @@ __all__ = ["Headroom", "HeadroomConfig"]
 
 @dataclass(frozen=True, slots=True)
 class HeadroomConfig:
-    """Limits of ``Headroom`` (see module docstring); ``max_busy`` is a fraction of one core,
+    """Limits of ``Headroom`` (see module docstring); ``max_busy`` and ``max_own`` are fractions
+    of one core (the process's CPU; the first streams' own price, ``Headroom.own_verdict``),
     ``overhead`` a frame's CPU over the pump's timed share of it, ``max_wait_ms`` the most a frame
     may have spent in the server lately."""
 
@@ -65,12 +86,13 @@ class HeadroomConfig:
     default_cost: float = 0.01  # a stream's share of a core before any is measured (1 %)
     overhead: float = 1.5
     max_wait_ms: float = 80.0
+    max_own: float = 0.75
 
     def __post_init__(self) -> None:
-        if not (self.max_lag_ms > 0 and self.max_busy > 0 and self.max_wait_ms > 0
+        if not (self.max_lag_ms > 0 and self.max_busy > 0 and self.max_wait_ms > 0 and self.max_own > 0
                 and self.default_cost >= 0 and self.overhead >= 1):
-            raise ValueError("HeadroomConfig: max_lag_ms, max_busy, max_wait_ms > 0, default_cost >= 0 "
-                             "and overhead >= 1 expected")
+            raise ValueError("HeadroomConfig: max_lag_ms, max_busy, max_wait_ms, max_own > 0, default_cost "
+                             ">= 0 and overhead >= 1 expected")
         if not 0 < self.interval_s < self.window_s:
             raise ValueError("HeadroomConfig: 0 < interval_s < window_s expected")
 
@@ -84,12 +106,17 @@ class Headroom:
     def __init__(self, config: HeadroomConfig | None = None, *,
                  cpu_clock: Callable[[], float] = time.process_time,
                  work_clock: Callable[[], float] | None = None,
-                 wait_probe: Callable[[float], float] | None = None) -> None:
+                 wait_probe: Callable[[float], float] | None = None,
+                 steady_work_clock: Callable[[], float] | None = None,
+                 steady_streams_clock: Callable[[], float] | None = None) -> None:
         self.config = config or HeadroomConfig()
         self._cpu_clock = cpu_clock
         self.work_clock = work_clock  # the hub sets its pump's (``FramePump.work_s``)
         self.wait_probe = wait_probe  # ... and ``FramePump.longest_wait_s`` (seconds in a window)
-        self._samples: deque[tuple[float, float, float, float]] = deque()  # (time, cpu s, work s, lag ms)
+        self.steady_work_clock = steady_work_clock  # ... ``FramePump.steady_work_s``
+        self.steady_streams_clock = steady_streams_clock  # ... ``FramePump.steady_streams_s``
+        # (time, cpu s, work s, lag ms, steady work s, steady stream-seconds)
+        self._samples: deque[tuple[float, float, float, float, float, float]] = deque()
         self._admitted: deque[float] = deque()  # times of recent admissions
         self._task: asyncio.Task[None] | None = None
         self.refused = 0
@@ -113,13 +140,15 @@ class Headroom:
     def record(self, now: float, lag_ms: float = 0.0) -> None:
         """One sample at ``now`` (the loop's clock): the clocks' readings and the lag seen."""
         work = self.work_clock() if self.work_clock is not None else 0.0
-        self._samples.append((now, self._cpu_clock(), work, lag_ms))
+        steady = self.steady_work_clock() if self.steady_work_clock is not None else 0.0
+        streams = self.steady_streams_clock() if self.steady_streams_clock is not None else 0.0
+        self._samples.append((now, self._cpu_clock(), work, lag_ms, steady, streams))
         while self._samples and self._samples[0][0] < now - self.config.window_s:
             self._samples.popleft()
 
     def lag_ms(self) -> float:
         """The largest event-loop lag in the window (ms; 0 before any sample)."""
-        return max((lag for *_, lag in self._samples), default=0.0)
+        return max((sample[3] for sample in self._samples), default=0.0)
 
     def wait_ms(self) -> float:
         """The most a frame spent in the server in the window (ms; 0 without a probe)."""
@@ -152,6 +181,42 @@ class Headroom:
             return average
         return min(average, cfg.overhead * work / streams)
 
+    def stream_price(self) -> float | None:
+        """A started stream's share of a core: the pump's seconds on started streams' frames per
+        stream-second of them over the window (None before 0.1 stream-seconds or without the
+        clocks)."""
+        if len(self._samples) < 2 or self.steady_streams_clock is None or self.steady_work_clock is None:
+            return None
+        first, last = self._samples[0], self._samples[-1]
+        streams_s = last[5] - first[5]
+        return (last[4] - first[4]) / streams_s if streams_s >= 0.1 else None
+
+    def own_verdict(self, streams: int, now: float | None = None) -> str | None:
+        """The rule for the first streams (module docstring): None when ``streams + 1`` streams at
+        ``stream_price`` fit within ``max_own``, else why not; an admission is counted for
+        ``verdict``'s projection."""
+        cfg = self.config
+        if now is None:
+            now = asyncio.get_running_loop().time()
+        self._recent(now)
+        price = self.stream_price()
+        if streams > 0 and price is not None:
+            projected = price * (streams + 1)
+            if projected > cfg.max_own:
+                return self._refuse(f"ingest is at capacity: {streams} streams at {100 * price:.0f} % of a "
+                                    f"core each, {100 * projected:.0f} % with this stream (limit "
+                                    f"{100 * cfg.max_own:.0f} %); try again later")
+        self._admitted.append(now)
+        return None
+
+    def _recent(self, now: float) -> float:
+        """The admissions of the last ``window_s``, each counted for the part of the window it has
+        not yet been in (its load is not yet wholly in the window's averages)."""
+        window = self.config.window_s
+        while self._admitted and self._admitted[0] < now - window:
+            self._admitted.popleft()
+        return sum(1.0 - (now - at) / window for at in self._admitted)
+
     def verdict(self, streams: int, now: float | None = None) -> str | None:
         """None when one more stream fits beside ``streams`` open ones, else why not (the reason a
         refused client gets); an admission is counted for the projection. ``now``: the loop's
@@ -159,8 +224,7 @@ class Headroom:
         cfg = self.config
         if now is None:
             now = asyncio.get_running_loop().time()
-        while self._admitted and self._admitted[0] < now - cfg.window_s:
-            self._admitted.popleft()
+        recent = self._recent(now)
         lag = self.lag_ms()
         if lag > cfg.max_lag_ms:
             return self._refuse(f"ingest is at capacity: the server lags {lag:.0f} ms (limit "
@@ -168,8 +232,6 @@ class Headroom:
         busy = self.busy()
         if busy is not None:
             cost = self.cost(streams)
-            # an admission's load shows in the window's average as the window moves past it
-            recent = sum(1.0 - (now - at) / cfg.window_s for at in self._admitted)
             projected = busy + cost * (recent + 1)
             if projected > cfg.max_busy:
                 return self._refuse(f"ingest is at capacity: the server is {100 * busy:.0f} % busy, "

@@ -79,7 +79,8 @@ class IngestConfig:
     ``max_message_bytes`` applies to every ingest message, hello included; ``max_camera_bytes``
     to every camera message. ``max_ingest_streams`` is a hard cap; below it a new ingest stream is
     admitted while the replica has headroom (``headroom``: ``ingest.headroom``), the first
-    ``min_ingest_streams`` always. uvicorn's own ``ws_max_size`` must be at least the larger of the
+    ``min_ingest_streams`` unless that many streams at their measured price fill the core
+    (``Headroom.own_verdict``). uvicorn's own ``ws_max_size`` must be at least the larger of the
     two (``ws_max_size`` below): uvicorn closes a bigger message itself, with 1009, before the
     application sees it.
     """
@@ -156,7 +157,9 @@ class IngestHub:
         self.pump = FramePump()  # latest-wins, batched processing of the ingest streams' frames
         # admission prices a stream by the pump's time per frame and reads how long frames wait
         self.headroom = Headroom(self.config.headroom, work_clock=self.pump.work_s,
-                                 wait_probe=self.pump.longest_wait_s)
+                                 wait_probe=self.pump.longest_wait_s,
+                                 steady_work_clock=self.pump.steady_work_s,
+                                 steady_streams_clock=self.pump.steady_streams_s)
         self.skipped_closed = 0  # frames skipped on ingest connections that have closed
         self._ids = itertools.count(1)
         self._claiming: set[str] = set()  # ids whose replica-wide claim is being awaited
@@ -178,15 +181,15 @@ class IngestHub:
 
     def admission(self) -> str | None:
         """Why a new ingest stream is refused now (1013, "at capacity"), or None to admit it: the
-        hard cap, then, beyond ``min_ingest_streams``, the replica's measured headroom."""
+        hard cap, then, beyond ``min_ingest_streams``, the replica's measured headroom; below it
+        only the streams' own measured price (``Headroom.own_verdict``)."""
         cfg, count = self.config, self.ingest_count()
         self.headroom.config = cfg.headroom  # the config may have been replaced since
         self.headroom.start()
         if count >= cfg.max_ingest_streams:
             return f"ingest streams are at capacity ({cfg.max_ingest_streams}); try again later"
         if count < cfg.min_ingest_streams:
-            self.headroom.verdict(count)  # counted for the projection, never refused
-            return None
+            return self.headroom.own_verdict(count)
         return self.headroom.verdict(count)
 
     async def claim(self, name: str | None, prefix: str) -> str:

@@ -25,7 +25,11 @@ frames in one call (each call costs a fixed part, the rig about 0.35 ms and the 
 about 0.3 ms, and then 0.01 and 0.035 ms per frame: 90 frames a round at 100 streams of 30 Hz
 instead of 60 with at most 20 ms save about 0.01 ms a frame, for 5 ms more latency on average;
 and admission prices a stream by the pump's time per frame, ``work_s``, so the rounds' fixed
-parts are a stream's cost too).
+parts are a stream's cost too). Two more clocks price a stream as it runs once started
+(``Headroom.own_verdict``): ``steady_work_s``, the seconds on the frames of streams past their
+first ``WARM_FRAMES`` (a stream's first frames cost 30-120 ms: its extractors built, the fit's
+first solve, the process's lazy imports; a fit frame then costs 3-5 ms), and
+``steady_streams_s``, the seconds those streams have been open since (stream-seconds).
 """
 
 from __future__ import annotations
@@ -49,8 +53,8 @@ from service.frames import Float, RotationFrame
 from service.server.ingest.decoders import FrameError, LandmarkInput, degenerate_reason
 from service.server.live import LiveStream
 
-__all__ = ["BATCH_MAX_S", "BATCH_PER_STREAM_S", "BATCH_S", "MAX_AGE_S", "QUEUE", "YIELD_S", "FramePump",
-           "Slot", "batch_interval"]
+__all__ = ["BATCH_MAX_S", "BATCH_PER_STREAM_S", "BATCH_S", "MAX_AGE_S", "QUEUE", "WARM_FRAMES", "YIELD_S",
+           "FramePump", "Slot", "batch_interval"]
 
 log = logging.getLogger("jointangles.ingest")
 
@@ -60,6 +64,7 @@ BATCH_PER_STREAM_S = 0.0005  # ... and longer with more streams open: 10 ms for 
 BATCH_MAX_S = 0.030  # at most this long (from 60 streams on)
 QUEUE = 8  # frames waiting per stream at most (a full queue drops its oldest)
 MAX_AGE_S = 0.1  # a frame that waited longer is skipped when a newer one of its stream waits
+WARM_FRAMES = 5  # a stream's first frames processed (its start-up) are not in the steady clocks
 Pending = RotationFrame | LandmarkInput
 
 
@@ -78,6 +83,7 @@ class Slot:
     processed: Callable[[float], None]
     waiting: deque[tuple[int, float, Pending]] = field(default_factory=deque)
     skipped: int = 0
+    frames: int = 0  # processed
     closed: bool = False
 
     def fresh(self, now: float) -> list[tuple[int, Pending]]:
@@ -107,10 +113,33 @@ class FramePump:
         #: (``time.monotonic()`` at a round's end, the seconds its oldest frame spent in the server:
         #: from ``offer`` to the round's end) of the last rounds (admission reads them, ``Headroom``)
         self.waits: deque[tuple[float, float]] = deque(maxlen=512)
+        self._steady_work_s = 0.0
+        self._steady: set[Slot] = set()  # open slots past their first ``WARM_FRAMES``
+        self._streams_s = 0.0  # stream-seconds of ``_steady`` up to ``_streams_at`` (monotonic)
+        self._streams_at = time.monotonic()
 
     def work_s(self) -> float:
         """Seconds spent on frames so far, all stages (admission's work clock, ``Headroom``)."""
         return sum(self.stage_s.values())
+
+    def steady_work_s(self) -> float:
+        """Seconds spent so far on the frames of streams past their first ``WARM_FRAMES`` (the
+        stages' time of each, the rig's round shared among its frames)."""
+        return self._steady_work_s
+
+    def steady_streams_s(self) -> float:
+        """Stream-seconds so far of the streams past their first ``WARM_FRAMES``, from then until
+        they closed or now (``steady_work_s`` over it: the pump's seconds per second per stream)."""
+        return self._streams_s + len(self._steady) * (time.monotonic() - self._streams_at)
+
+    def _steady_change(self, slot: Slot, steady: bool) -> None:
+        now = time.monotonic()
+        self._streams_s += len(self._steady) * (now - self._streams_at)
+        self._streams_at = now
+        if steady:
+            self._steady.add(slot)
+        else:
+            self._steady.discard(slot)
 
     def longest_wait_s(self, window_s: float) -> float:
         """The most seconds a frame spent in the server (offered to processed, skipped ones too)
@@ -133,6 +162,8 @@ class FramePump:
         slot.waiting.clear()
         self._ready.pop(slot, None)
         self._open.discard(slot)
+        if slot in self._steady:
+            self._steady_change(slot, False)
 
     def offer(self, slot: Slot, seq: int, frame: Pending) -> None:
         """``frame`` (message ``seq``) is the stream's newest; a full queue drops its oldest."""
@@ -178,7 +209,9 @@ class FramePump:
         rig_at = [i for i, (slot, _, frame) in enumerate(taken)
                   if slot.fit is None and isinstance(frame, LandmarkInput)]
         rigged = dict(zip(rig_at, _rig([taken[i][2] for i in rig_at]), strict=True))  # type: ignore[misc]
-        stage["rig"] += time.perf_counter() - started
+        rig_s = time.perf_counter() - started
+        stage["rig"] += rig_s
+        rig_share = rig_s / len(rig_at) if rig_at else 0.0
         started = time.perf_counter()
         for wave in _waves(taken):  # each stream's 1st frame, then its 2nd, ...: in order per stream
             ready: list[tuple[int, RotationFrame, float]] = []  # (index in taken, frame, seconds so far)
@@ -219,7 +252,13 @@ class FramePump:
                 self.frames += 1
                 done_s = time.perf_counter() - t0
                 stage["publish"] += done_s
-                slot.processed(spent + (share if pair is not None else 0.0) + done_s)
+                frame_s = spent + (share if pair is not None else 0.0) + done_s
+                slot.processed(frame_s)
+                slot.frames += 1
+                if slot.frames > WARM_FRAMES:
+                    self._steady_work_s += frame_s + (rig_share if i in rigged else 0.0)
+                elif slot.frames == WARM_FRAMES and not slot.closed:
+                    self._steady_change(slot, True)
                 if time.perf_counter() - started > YIELD_S:
                     await asyncio.sleep(0)
                     started = time.perf_counter()
