@@ -45,6 +45,7 @@ MAX_TIME_S = 1e12
 
 
 _MAX, _MIN = np.maximum.reduce, np.minimum.reduce
+_F4, _F8 = np.dtype("<f4"), np.dtype(np.float64)  # made once: a dtype string is parsed on every call
 
 
 class FrameError(ValueError):
@@ -68,11 +69,13 @@ def unpack_map(message: bytes | str, required: tuple[str, ...]) -> dict[str, Any
         raise FrameError(f"frame: not msgpack ({type(exc).__name__}: {exc})"[:_MAX_REASON]) from None
     if not isinstance(doc, dict):
         raise FrameError(f"frame: expected a msgpack map, got {type(doc).__name__}")
-    if not all(isinstance(k, str) for k in doc):
-        raise FrameError("frame: expected a msgpack map with string keys")
-    missing = [k for k in required if k not in doc]
-    if missing:
-        raise FrameError(f"frame: missing key(s) {missing}; a frame has {list(required)}")
+    for k in doc:  # a loop, not all(...) over a generator: once per frame of every stream
+        if not isinstance(k, str):
+            raise FrameError("frame: expected a msgpack map with string keys")
+    for k in required:
+        if k not in doc:
+            missing = [k for k in required if k not in doc]
+            raise FrameError(f"frame: missing key(s) {missing}; a frame has {list(required)}")
     return doc
 
 
@@ -107,7 +110,7 @@ def _floats(value: object, n: int, name: str, shape: str, limit: float = math.in
                          f"{type(value).__name__}")
     if len(value) != 4 * n:
         raise FrameError(f"{name}: expected {4 * n} bytes ({shape} float32), got {len(value)}")
-    arr = np.frombuffer(value, dtype="<f4").astype(np.float64)
+    arr = np.frombuffer(value, _F4).astype(_F8)
     largest = float(_MAX(np.abs(arr), initial=0.0))  # ``.max(initial=0.0)`` without its Python layer
     if not math.isfinite(largest):
         raise FrameError(f"{name}: {int((~np.isfinite(arr)).sum())} non-finite value(s)")
@@ -120,7 +123,7 @@ def _visibility(value: object, n: int) -> Float:
     """``n`` visibilities: ``read_floats`` of ``value``, in 0..1. In the common case two reductions
     (a NaN or inf fails their test too); a value that fails is read again for its reason."""
     if isinstance(value, bytes) and len(value) == 4 * n:
-        arr = np.frombuffer(value, dtype="<f4").astype(np.float64)
+        arr = np.frombuffer(value, _F4).astype(_F8)
         if _MIN(arr) >= 0.0 and _MAX(arr) <= 1.0:
             return arr
     arr = read_floats(value, n, "visibility", f"[{n}]")  # its reason (not bin, size, non-finite), or:
