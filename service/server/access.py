@@ -80,12 +80,14 @@ class KeyVerifier(Protocol):
 class Access:
     """An authenticated caller: its role and a short id for the audit log (never the key).
 
-    ``session_id`` is set for a patient's invite: it allows only that one session's streams.
+    ``session_id`` is set for a patient's invite: it allows only that one session's streams;
+    ``may_finish`` when that invite has the ``finish`` scope (its page may end the session).
     """
 
     role: Role
     actor: str
     session_id: str | None = None
+    may_finish: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -158,7 +160,8 @@ def resolve_access(rt: Runtime, *, key: str | None = None, ticket: str | None = 
         found = rt.key_gate.call_blocking(invite, client,
                                           lambda: rt.store.verify_invite(invite, scope=invite_scope))
         return None if found is None else Access(role="device", actor=f"invite:{found.id}",
-                                                 session_id=found.session_id)
+                                                 session_id=found.session_id,
+                                                 may_finish=InviteScope.FINISH in found.scopes)
     if ticket:
         return rt.tickets.redeem(ticket, path)
     if rt.settings.no_auth:

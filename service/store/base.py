@@ -165,6 +165,10 @@ class InviteScope(enum.Enum):
 
     INGEST = "ingest"  # send camera images or landmarks
     STREAM = "stream"  # read the session's own angle stream
+    #: end the session (the patient's "Finish": ``{"type": "finish"}`` on the ingest connection
+    #: the invite opened, so it needs ``INGEST`` too); without it only a clinician's stop, the
+    #: invite's end or the grace running out ends the session
+    FINISH = "finish"
 
 
 @dataclass(frozen=True, slots=True)

@@ -153,6 +153,39 @@ def test_the_repetition_counter_reaches_the_number_of_squats(browser: Any, serve
     assert "stalled" in banner.lower()
 
 
+def test_an_impossible_knee_reads_out_of_range_never_as_a_number(browser: Any, serve: Any,
+                                                                 tmp_path: Path) -> None:
+    """A replay whose right knee is held hyperextended at -60 degrees (plausible: from -30) for
+    its middle seconds: the card says "out of range" there, shows numbers before, and never
+    shows a number beyond the joint's limits (docs/protocol.md, frame ``implausible``)."""
+    table = load_table("soma_gemx")
+    segments = tuple(table.skeleton.roles.values())
+    t = np.arange(12 * 30) / 30.0
+    targets = squat_angles(t, reps=2, duration_s=12.0)
+    knee = np.array(targets["knee_angle_r"], dtype=np.float64)
+    knee[(t > 3.0) & (t < 9.0)] = -60.0
+    targets["knee_angle_r"] = knee
+    rest = np.broadcast_to(np.eye(3), (len(segments), 3, 3)).copy()
+    R = pose_from_angles(table, targets, segments=segments, rest=rest)
+    rec = tmp_path / "hyperextended.npz"
+    save_recording(rec, Recording(R=R, t=t, segments=segments, rest=rest, body_model="SOMA",
+                                  source="synthetic: a hyperextended knee (tests/browser)"), float32=True)
+    knee_card = "[data-testid=value-knee_angle_r] .num"
+    with serve(replay(rec, speed=1.0), no_auth=True) as server, \
+            guarded_page(browser, "live-range") as (page, _):
+        page.goto(f"{server.base}/live?exercise=squat")
+        page.wait_for_function(f"document.querySelector('{knee_card}')?.textContent === 'out of range'",
+                               timeout=20000)
+        page.screenshot(path=str(artifact("live-out-of-range.png")))
+        shown = []
+        for _ in range(40):  # 6 s of the loop: numbers come back, none beyond -30
+            shown.append(page.inner_text(knee_card))
+            page.wait_for_timeout(150)
+    numbers = [float(v) for v in shown if v not in ("out of range", "—")]
+    assert numbers, shown
+    assert min(numbers) >= -30.0, shown
+
+
 def test_the_page_reconnects_after_a_server_restart_and_resyncs(browser: Any, tmp_path: Path) -> None:
     port = free_port()
     data = tmp_path / "data"

@@ -38,14 +38,16 @@ HELLO = {"type": "hello", "protocol": 1, "kind": "landmarks"}
 FIGURE = stick_figure(0.0, knee_flex_r=40.0, hip_flex_r=20.0)
 
 
-def invited(http: httpx.Client, store: SqliteStore) -> tuple[str, str]:
+def invited(http: httpx.Client, store: SqliteStore,
+            scopes: frozenset[InviteScope] = frozenset({InviteScope.INGEST, InviteScope.FINISH})
+            ) -> tuple[str, str]:
     """A clinician's new session and an ingest invite for it: (session id, token)."""
     clinician = store.create_api_key(name="Dr I", role=Role.CLINICIAN)[1]
     created = http.post("/api/sessions", headers=bearer(clinician),
                         json={"subject": "P12", "exercise": "squats", "consent": CONSENT})
     assert created.status_code == 201, created.text
     sid = created.json()["id"]
-    _, token = store.create_invite(sid, ttl_s=600, scopes=frozenset({InviteScope.INGEST}))
+    _, token = store.create_invite(sid, ttl_s=600, scopes=scopes)
     return sid, token
 
 
@@ -164,6 +166,38 @@ def test_finish_ends_the_session_at_once(server: tuple[str, httpx.Client], store
     wait_for(lambda: state(store, sid) is SessionState.STOPPED, 2.0, "the finish")
     summarised(store, sid)
     assert 30 - SKIPPABLE <= store.get_session(sid).n_frames <= 30
+
+
+def test_finish_needs_the_finish_scope(server: tuple[str, httpx.Client], store: SqliteStore) -> None:
+    """An invite without ``finish`` (e.g. a link the clinician ends) is answered with an error
+    naming the scope; the connection and the recording go on."""
+    addr, http = server
+    sid, token = invited(http, store, frozenset({InviteScope.INGEST}))
+    with patient(addr, token) as ws:
+        send(ws, 0.0)
+        frames(store, sid, 30, "the frames")
+        ws.send(json.dumps({"type": "finish"}))
+        doc: dict[str, object] = {}
+        while doc.get("type") != "error":  # angle frames (binary) come first
+            msg = ws.recv(timeout=10)
+            doc = json.loads(msg) if isinstance(msg, str) else {}
+        assert "'finish' scope" in doc["reason"], doc
+        send(ws, 1.0)
+        frames(store, sid, 60, "frames after the refused finish")
+    assert state(store, sid) is not SessionState.STOPPED
+
+
+def test_the_invite_route_checks_finish_needs_ingest(server: tuple[str, httpx.Client],
+                                                     store: SqliteStore) -> None:
+    _, http = server
+    clinician = store.create_api_key(name="Dr F", role=Role.CLINICIAN)[1]
+    sid = http.post("/api/sessions", headers=bearer(clinician),
+                    json={"subject": "P13", "exercise": "squats", "consent": CONSENT}).json()["id"]
+    bad = http.post(f"/api/sessions/{sid}/invites", headers=bearer(clinician),
+                    json={"scopes": ["stream", "finish"]})
+    assert bad.status_code == 422 and "'finish' needs 'ingest'" in bad.text, bad.text
+    made = http.post(f"/api/sessions/{sid}/invites", headers=bearer(clinician), json={})
+    assert made.status_code == 201 and made.json()["scopes"] == ["finish", "ingest", "stream"], made.text
 
 
 def serve(store: SqliteStore) -> FastAPI:

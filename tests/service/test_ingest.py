@@ -439,7 +439,8 @@ def test_a_patient_invite_records_its_own_session_from_landmarks(tmp_path: Path)
         session = store.create_session(subject="P7", exercise="squats", consent={"given": True},
                                        provenance={"stream": "live", "created_by": "key:abc",
                                                    "table": {"id": "soma_gemx", "status": "published"}})
-        _, token = store.create_invite(session.id, ttl_s=600, scopes=frozenset({InviteScope.INGEST}))
+        _, token = store.create_invite(session.id, ttl_s=600,
+                                       scopes=frozenset({InviteScope.INGEST, InviteScope.FINISH}))
         figure = stick_figure(0.0, knee_flex_r=40.0, hip_flex_r=20.0)
         hello = {"type": "hello", "protocol": 1, "kind": "landmarks"}
         with running(app) as addr:

@@ -292,7 +292,8 @@ def invited_session(store: PostgresStore) -> tuple[str, str]:
     ingest invite for it: (session id, token)."""
     sid = store.create_session(subject="P18", exercise="squats", consent=CONSENT,
                                provenance={"created_by": "key:test"}).id
-    return sid, store.create_invite(sid, ttl_s=600, scopes=frozenset({InviteScope.INGEST}))[1]
+    return sid, store.create_invite(sid, ttl_s=600,
+                                    scopes=frozenset({InviteScope.INGEST, InviteScope.FINISH}))[1]
 
 
 def test_a_patient_reconnecting_to_another_replica_resumes_the_session_there(

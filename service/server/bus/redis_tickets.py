@@ -27,14 +27,16 @@ def access_to(access: Access | None) -> dict[str, Any] | None:
     """``access`` as JSON-ready data (role, actor, session id; never a key)."""
     if access is None:
         return None
-    return {"role": access.role, "actor": access.actor, "session_id": access.session_id}
+    return {"role": access.role, "actor": access.actor, "session_id": access.session_id,
+            "may_finish": access.may_finish}
 
 
 def access_from(doc: Any) -> Access | None:
     """The inverse of ``access_to``; None for anything else."""
     if not isinstance(doc, dict) or doc.get("role") not in ("admin", "clinician", "device"):
         return None
-    return Access(role=doc["role"], actor=str(doc.get("actor", "")), session_id=doc.get("session_id"))
+    return Access(role=doc["role"], actor=str(doc.get("actor", "")), session_id=doc.get("session_id"),
+                  may_finish=doc.get("may_finish") is True)
 
 
 class RedisTickets:

@@ -60,6 +60,7 @@ from service.server.ingest.link import (
     Link,
     Outcome,
     delivered,
+    finish,
     is_finish,
     link_for,
     ready_message,
@@ -71,7 +72,6 @@ from service.server.ingest.link import (
     stream_extractor,
 )
 from service.server.live import LiveStream
-from service.server.sessions.recording import request_finish
 
 __all__ = ["CAMERA_ESTIMATOR", "CAMERA_IDLE_S", "MAX_RESTARTS", "CameraDecoder", "router", "serve_camera"]
 
@@ -216,9 +216,10 @@ async def _serve(hub: IngestHub, websocket: WebSocket, access: Access, estimator
             seq = link.received
             link.received += 1
             if isinstance(message, str) and is_finish(message):  # the patient's "Finish" button
-                if request_finish(rt, link.session):
+                refused = finish(rt, link)
+                if refused is None:
                     return (1000, "session finished")
-                await delivered(sub, reject(link, sub, seq, "finish: nothing is recorded on this connection"))
+                await delivered(sub, reject(link, sub, seq, refused))
                 continue
             try:
                 jpeg, t = decoder.decode(message)

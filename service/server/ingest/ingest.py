@@ -43,6 +43,7 @@ from service.server.ingest.link import (
     IngestHub,
     Outcome,
     delivered,
+    finish,
     is_finish,
     link_for,
     ready_message,
@@ -55,7 +56,6 @@ from service.server.ingest.link import (
 )
 from service.server.ingest.pump import Slot
 from service.server.live import LiveStream
-from service.server.sessions.recording import request_finish
 
 __all__ = ["router", "serve_ingest"]
 
@@ -115,9 +115,9 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
             seq = link.received
             link.received += 1
             if isinstance(message, str) and is_finish(message):  # the patient's "Finish" button
-                if request_finish(rt, link.session):
+                refused = finish(rt, link)
+                if refused is None:
                     return (1000, "session finished")
-                refused = "finish: nothing is recorded on this connection (an invite's, from its 1st frame)"
                 await delivered(sub, reject(link, sub, seq, refused))
                 continue
             try:

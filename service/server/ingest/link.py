@@ -58,8 +58,8 @@ from service.server.runtime import LIVE_STREAM, Runtime
 from service.server.sessions.recording import request_finish
 
 __all__ = ["CLOSE_SERVER_ERROR", "CLOSE_TAKEN_OVER", "CLOSE_TOO_BIG", "TAKEN_OVER", "HubDep",
-           "IngestConfig", "IngestHub", "Link", "Outcome", "delivered", "error_message", "get_hub",
-           "is_finish", "link_for", "ready_message", "receive_hello", "receive_message", "refuse",
+           "IngestConfig", "IngestHub", "Link", "Outcome", "delivered", "error_message", "finish",
+           "get_hub", "is_finish", "link_for", "ready_message", "receive_hello", "receive_message", "refuse",
            "reject", "run_link", "stream_extractor"]
 
 log = logging.getLogger("jointangles.ingest")
@@ -276,6 +276,18 @@ def is_finish(text: str) -> bool:
     except (ValueError, RecursionError):
         return False
     return isinstance(doc, dict) and doc.get("type") == "finish"
+
+
+def finish(rt: Runtime, link: Link) -> str | None:
+    """The patient's "Finish" (``{"type": "finish"}``): None when it ended the link's session
+    (the caller closes with 1000), else why not, for an ``error`` to the sender. Only an invite
+    with the ``finish`` scope may end its session (``Access.may_finish``)."""
+    if link.session is not None and not getattr(link.access, "may_finish", False):
+        return ("finish: this link may not end the session (its invite has no 'finish' scope); "
+                "the clinician ends it")
+    if request_finish(rt, link.session):
+        return None
+    return "finish: nothing is recorded on this connection (an invite's, from its 1st frame)"
 
 
 def error_message(seq: int | None, reason: str) -> str:

@@ -62,8 +62,9 @@ class SessionOut(BaseModel):
 
 class InviteCreate(BaseModel):
     ttl_s: float = Field(3600.0, gt=0, le=7 * 24 * 3600, description="valid for this long (s)")
-    scopes: list[str] = Field(default_factory=lambda: ["ingest", "stream"],
-                              description="ingest: send camera or landmarks; stream: watch own angles")
+    scopes: list[str] = Field(default_factory=lambda: ["ingest", "stream", "finish"],
+                              description="ingest: send camera or landmarks; stream: watch own angles; "
+                                          "finish: end the session from the patient's page (needs ingest)")
 
 
 class InviteOut(BaseModel):

@@ -75,6 +75,20 @@ def _get(store: Store, session_id: str) -> Session:
         raise HTTPException(404, f"no session {session_id!r}") from None
 
 
+def _invite_scopes(names: list[str]) -> frozenset[InviteScope]:
+    """An invite's scopes from their names; 422 naming what is wrong (``finish`` rides on the
+    ingest connection, so it needs ``ingest``)."""
+    try:
+        scopes = frozenset(InviteScope(s) for s in names)
+    except ValueError:
+        raise HTTPException(422, f"scopes: expected some of {[s.value for s in InviteScope]}, "
+                                 f"got {names}") from None
+    if InviteScope.FINISH in scopes and InviteScope.INGEST not in scopes:
+        raise HTTPException(422, "scopes: 'finish' needs 'ingest' (the patient finishes on the "
+                                 f"ingest connection), got {names}")
+    return scopes
+
+
 def _readable(store: Store, session_id: str, access: Access) -> Session:
     """The session if ``access`` may act on it (``rules.may_read_session``); else 404, as for a
     missing one, so a device learns nothing about others' session ids."""
@@ -191,10 +205,7 @@ def invite(session_id: str, body: InviteCreate, rt: RuntimeDep, request: Request
     patient's page on ``--public-url`` (else the address this request came to)."""
     store = rt.store
     session = _get(store, session_id)
-    try:
-        scopes = frozenset(InviteScope(s) for s in body.scopes)
-    except ValueError:
-        raise HTTPException(422, f"scopes: expected 'ingest' and/or 'stream', got {body.scopes}") from None
+    scopes = _invite_scopes(body.scopes)
     record, token = store.create_invite(session_id, ttl_s=body.ttl_s, scopes=scopes)
     store.audit(actor=access.actor, action="invite", session_id=session_id, subject=session.subject,
                 detail={"invite": record.id, "scopes": sorted(s.value for s in scopes)})

@@ -287,7 +287,10 @@ function render() {
     const card = document.querySelector(`.card[data-channel="${ch.name}"]`);
     if (!card) continue;
     const v = person ? f.angles[ch.index] : NaN;
-    card.querySelector(".num").textContent = fmt(v);
+    // a value outside the joint's plausible range arrives blanked and flagged (docs/protocol.md)
+    const outOfRange = person && Array.isArray(f.implausible) && f.implausible.includes(ch.index);
+    card.querySelector(".num").textContent = outOfRange ? "out of range" : fmt(v);
+    card.classList.toggle("out-of-range", outOfRange);
     card.classList.toggle("stale", !person);
     const band = state.targets[jointOf(ch.name)];
     const where = person ? bandState(v, band) : null;
@@ -314,6 +317,7 @@ function render() {
 function blankCards() {
   for (const card of document.querySelectorAll(".card")) {
     card.querySelector(".num").textContent = "—";
+    card.classList.remove("out-of-range");
     card.classList.add("stale");
     card.dataset.band = "";
   }
@@ -595,7 +599,7 @@ function inviteDialog() {
         consent: { given: $("invite-consent").checked, by: $("invite-by").value.trim(),
           text: "telerehabilitation session from home (patient link)" } });
       const inv = await api.post(`/api/sessions/${encodeURIComponent(session.id)}/invites`,
-        { ttl_s: Number($("invite-ttl").value), scopes: ["ingest", "stream"] });
+        { ttl_s: Number($("invite-ttl").value), scopes: ["ingest", "stream", "finish"] });
       $("invite-link").value = patientLink(inv);
       $("invite-warning").hidden = !inv.link_warning;
       $("invite-warning").textContent = inv.link_warning ? `⚠ Warning: ${inv.link_warning}.` : "";
