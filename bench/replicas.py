@@ -23,6 +23,12 @@ viewer on another replica pays), the ratio of the p99s, frames delivered on each
 CPU (fraction of one core, utime + stime from /proc) of A, B and Redis over the window, plus
 the load average (the machine may be shared: compare the two paths of one run, not runs).
 
+Also reported, "ingest send -> viewer": each frame's receive wall time minus the time this process
+sent the ingest message it came from (paired by stream and the message's ``t``), on both paths:
+what a patient's frame waits in all, A's ingest pump and its rounds included. ``sent_ms`` is
+stamped when A encodes the frame, so work that A does before it, such as Redis or B running on
+A's core in the middle of a round, shows here and not in the latencies above.
+
 ``--probe``: a third subscriber, a process of its own on ``--client-core`` subscribed to every
 frame channel in Redis itself, stamps when each frame leaves Redis; the added latency is then
 split in two, paired by stream and seq: "A -> Redis" (probe minus same-replica viewer: A's
@@ -160,6 +166,9 @@ class Run:
     refused: int = 0
     sent: int = 0
     closed: dict[str, list[int | None]] = field(default_factory=lambda: {"same": [], "cross": []})
+    sent_at: dict[tuple[int, int], float] = field(default_factory=dict)  # (stream, k) -> wall ms sent
+    e2e: dict[str, dict[tuple[int, int], float]] = field(
+        default_factory=lambda: {"same": {}, "cross": {}})  # path -> (stream, k) -> receive minus sent
 
 
 async def ingest(addr: str, i: int, run: Run, stop: asyncio.Event) -> None:
@@ -179,6 +188,7 @@ async def ingest(addr: str, i: int, run: Run, stop: asyncio.Event) -> None:
                     await asyncio.sleep(delay)
                 j = k % REC.n_frames
                 frame = {"t": k * period, "R": R32[j].tobytes(), "root": None}
+                run.sent_at[(i, k)] = time.time_ns() / 1e6
                 await ws.send(msgpack.packb(frame, use_bin_type=True))
                 if run.window[0] <= time.time_ns() / 1e6 <= run.window[1]:
                     run.sent += 1
@@ -194,7 +204,7 @@ async def _drain(ws: ClientConnection) -> None:
 
 async def view(addr: str, i: int, path: str, run: Run, stop: asyncio.Event) -> None:
     """A viewer of stream ``i``: records (stream, seq) -> receive minus sent, in ms."""
-    got = run.received[path]
+    got, e2e, rate = run.received[path], run.e2e[path], run.rate
     for _ in range(200):  # the stream may not be listed on B yet
         try:
             async with connect(f"ws://{addr}/ws/streams/bench-{i}", max_size=1 << 20, compression=None) as ws:
@@ -205,6 +215,9 @@ async def view(addr: str, i: int, path: str, run: Run, stop: asyncio.Event) -> N
                     if isinstance(message, bytes) and run.window[0] <= now <= run.window[1]:
                         doc = msgpack.unpackb(message, raw=False)
                         got[(i, doc["seq"])] = now - doc["sent_ms"]
+                        sent = run.sent_at.get((i, round(doc["t"] * rate)))
+                        if sent is not None:
+                            e2e[(i, doc["seq"])] = now - sent
                 run.closed[path].append(ws.close_code)  # closed by the server (1013: too slow)
             return
         except Exception:  # refused before it was registered: try again shortly
@@ -247,6 +260,8 @@ def summary(run: Run, streams: int, seconds: float, cpu: dict[str, float]) -> di
             "cross_p50_ms": pct(cross.values(), 50), "cross_p99_ms": pct(cross.values(), 99),
             "added_p50_ms": float(np.percentile(added, 50)), "added_p99_ms": float(np.percentile(added, 99)),
             "p99_ratio": pct(cross.values(), 99) / pct(same.values(), 99),
+            **{f"e2e_{path}_p{q}_ms": pct(run.e2e[path].values(), q)
+               for path in ("same", "cross") for q in (50, 99)},
             "delivered_same": len(same) / expected, "delivered_cross": len(cross) / expected,
             "viewers_closed": {k: v for k, v in run.closed.items() if v},
             "cpu": {n: round(v, 3) for n, v in cpu.items()}, "loadavg": os.getloadavg()}
@@ -384,6 +399,9 @@ def main() -> None:
                       f"{result['a_to_redis_p50_ms']:.2f}/{result['a_to_redis_p99_ms']:.1f} ms, "
                       f"Redis -> B's viewer {result['redis_to_b_p50_ms']:.2f}/"
                       f"{result['redis_to_b_p99_ms']:.1f} ms", flush=True)
+            print(f"  ingest send -> viewer p50/p99: same replica {result['e2e_same_p50_ms']:.1f}/"
+                  f"{result['e2e_same_p99_ms']:.1f} ms, across Redis {result['e2e_cross_p50_ms']:.1f}/"
+                  f"{result['e2e_cross_p99_ms']:.1f} ms", flush=True)
     print("\n| run | streams x Hz | same p50 / p99 | via Redis p50 / p99 | added p50 / p99 | p99 ratio | "
           "delivered | CPU A / B / Redis | load |\n|---|---|---|---|---|---|---|---|---|")
     for label, result in rows:

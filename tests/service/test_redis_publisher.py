@@ -276,3 +276,39 @@ def test_a_frame_is_written_as_pack_command_would_write_it() -> None:
                              ("jt:frames:live-r1", b"h{}\r\n")):
         written = b"".join(pub._packed(channel, message))  # what send and the backlog's batches write
         assert written == b"".join(conn.pack_command("PUBLISH", channel, message))
+
+
+def test_the_core_is_offered_once_after_each_loop_turn_that_wrote(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``yield_core``: one ``os.sched_yield`` at the start of the turn after a turn's direct writes,
+    never within the turn (the writes of one turn all go before it), none after a turn without."""
+    calls: list[int] = []  # pub.direct at each yield
+
+    async def test(url: str, pid: int) -> None:
+        client = _client(url)
+        pubs = {on: Publisher(on_failed=lambda exc: None, on_recovered=lambda: None, yield_core=on)
+                for on in (True, False)}
+        monkeypatch.setattr(os, "sched_yield", lambda: calls.append(pubs[True].direct))
+        tasks = [asyncio.create_task(pub.run(client)) for pub in pubs.values()]
+        for pub in pubs.values():
+            await _until(_connected(pub), "the publisher writes directly")
+        await asyncio.sleep(0)
+        await asyncio.sleep(0)
+        pub, off = pubs[True], pubs[False]
+        assert off.yields == 0 and pub.yields == len(calls) >= 1
+        for turn in range(3):
+            before = len(calls)
+            for i in range(10):  # one turn: no await between
+                pub.send(CHANNEL, b"t%d-%d" % (turn, i))
+                off.send(CHANNEL, b"o%d-%d" % (turn, i))
+            assert len(calls) == before, "not within the turn that writes"
+            await asyncio.sleep(0)
+            assert calls[before:] == [pub.direct], "once, after all ten writes of the turn"
+            await asyncio.sleep(0)  # a turn without writes
+            assert len(calls) == before + 1
+        assert off.yields == 0 and pub.yields == len(calls)
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        await client.aclose()
+
+    _run(test)

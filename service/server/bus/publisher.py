@@ -22,6 +22,19 @@ fails like an outage when that is refused. A Redis or ACL that refuses ``CLIENT 
 leaves replies on: a task then reads every reply, as before (``replies_off=False`` asks for
 that).
 
+After a loop turn's first direct write, a callback at the start of the next turn calls
+``os.sched_yield()`` (``yield_core``): the replica offers its core to what its writes woke (Redis
+and, through it, another replica's relay, where they share the core) once the turn that wrote
+is done, instead of going on with the next turn's ready work first. Where the core is shared,
+the woken Redis otherwise waited for the replica to block or for its scheduler slice to end
+(the frame reached Redis 1.1-1.3 ms, p50, after this replica's own viewer had it; 0.8-0.9 ms
+with the yield, bench/replicas.py at 50 streams of 30 Hz, A, B and Redis on one core); where nothing
+else waits for the core, the call returns at once: one system call per loop turn that published.
+It yields only between turns, never within one: a yield after each write got the frame to the
+other replica's viewer within 0.1 ms (p50) but made every later frame of the ingest pump's round
+wait for Redis and the relay: from a patient's send to its viewer 2-3 ms more at the median and
+8-16 ms at the p99 (docs/scaling.md).
+
 Messages go to the outbox instead while there is no connection, or while the socket's write
 buffer holds more than ``WRITE_BUFFER_MAX`` bytes (Redis reads slower than the replica writes);
 the writer task writes the outbox in batches once the buffer drains, and direct writes resume
@@ -35,6 +48,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 from collections import deque
 from collections.abc import Callable
 
@@ -58,7 +72,7 @@ class Publisher:
     def __init__(self, *, on_failed: Callable[[BaseException], None], on_recovered: Callable[[], None],
                  outbox_max: int = OUTBOX_MAX, retry_s: float = RETRY_S,
                  write_buffer_max: int = WRITE_BUFFER_MAX, ping_s: float = PING_S,
-                 check_channel: str | None = None, replies_off: bool = True) -> None:
+                 check_channel: str | None = None, replies_off: bool = True, yield_core: bool = True) -> None:
         self.outbox: deque[tuple[str, bytes]] = deque(maxlen=outbox_max)
         self.on_failed, self.on_recovered = on_failed, on_recovered
         self.retry_s = retry_s
@@ -74,6 +88,9 @@ class Publisher:
         self._replies_due = asyncio.Event()  # something written whose reply is not read yet
         self._unanswered = 0
         self._headers: dict[str, bytes] = {}
+        self.yield_core = yield_core and hasattr(os, "sched_yield")  # not on Windows
+        self._yield_due = False  # a callback to yield the core is scheduled
+        self.yields = 0  # times the core was offered (os.sched_yield) after a turn that wrote
 
     @property
     def unanswered(self) -> int:
@@ -90,11 +107,20 @@ class Publisher:
             writer.writelines(self._packed(channel, message))
             self._written(1)
             self.direct += 1
+            if self.yield_core and not self._yield_due:
+                self._yield_due = True
+                asyncio.get_running_loop().call_soon(self._yield)
             return
         if len(self.outbox) == self.outbox.maxlen:
             self.dropped += 1
         self.outbox.append((channel, message))
         self._wake.set()
+
+    def _yield(self) -> None:
+        """The turn that wrote is over: let what the writes woke have the core first."""
+        self._yield_due = False
+        self.yields += 1
+        os.sched_yield()
 
     def _packed(self, channel: str, message: bytes) -> tuple[bytes, bytes, bytes, bytes]:
         """``PUBLISH channel message`` as RESP, in four pieces (``writelines`` joins them once)."""
