@@ -3,9 +3,8 @@
 Every angle frame a client gets passes, on the usual path, through Starlette's
 ``WebSocket.send_bytes``, its exception-handling ``send`` wrappers, uvicorn's ASGI ``send`` (an
 ``asyncio.Event`` wait) and the websockets library's frame objects before one
-``transport.write``. Measured here, one server core, 200-byte messages to 100 loopback sockets
-in turn: 17-20 microseconds of thread CPU a message that way, 14-16 written directly (the rest is
-the write itself, the kernel's loopback TCP).
+``transport.write``: about half of a frame's send cost on a loaded server (bench/ingest.py,
+100 patients: some 13-20 microseconds of the 30-45 a publish takes, the rest the write itself).
 For uvicorn's ``websockets-sansio`` protocol (its default ``--ws``) ``direct_writer`` gives a
 ``write(data) -> bool`` that frames ``data`` itself, as websockets serialises a server's
 unfragmented binary frame (FIN, opcode 2, the 7/16/64-bit length, no mask), and writes it in one
