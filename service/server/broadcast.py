@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from service.server.protocol import EncodedFrame, Format
-from service.server.wire import direct_writer
 
 __all__ = ["Broadcaster", "ClientStats", "Send", "Subscriber", "websocket_send"]
 
@@ -43,15 +42,11 @@ class _Socket(Protocol):
 
 
 def websocket_send(websocket: _Socket) -> Send:
-    """``send(message)`` for ``websocket``: bytes as a binary message, text as a text message. A
-    binary message goes straight to the socket where ``service.server.wire.direct_writer`` can
-    write it at once (the same bytes, without the ASGI layers), else as ``send_bytes`` sends it."""
-    write = direct_writer(websocket)
+    """``send(message)`` for ``websocket``: bytes as a binary message, text as a text message."""
 
     async def send(message: bytes | str) -> None:
         if isinstance(message, bytes):
-            if write is None or not write(message):
-                await websocket.send_bytes(message)
+            await websocket.send_bytes(message)
         else:
             await websocket.send_text(message)
 
