@@ -1,6 +1,6 @@
 """Accuracy on a real trial with an OpenSim reference: this project beside naive 3-point angles.
 
-    .venv/bin/python bench/accuracy.py [--data DIR] [--scorer PATH] [--models full,heavy]
+    .venv/bin/python bench/accuracy.py [--data DIR] [--scorer PATH] [--models full,heavy] [--no-ensemble]
 
 For each view (``cam*.mp4`` in ``--data``, default ``../shared/data/balancing-dev``) and each
 MediaPipe model, MediaPipe runs once over the video (as ``python -m service process`` does: the
@@ -18,7 +18,9 @@ same landmarker, frames and media times); then, from those landmarks:
 
 Every variant goes through the same extractor (6 Hz causal Butterworth) and is scored by the
 trial's own scorer (``--scorer``, default ``../shared/tools/score_balancing.py``) at its best
-lag. Printed: mean MAE per view and variant, then MAE (n) per channel. Nothing here is fitted to
+lag. With both full and heavy among ``--models``, a last block per view scores their ensemble
+(``mediapipe:full+heavy``: the offline fit on both models' combined landmarks, from the same
+MediaPipe runs). Printed: mean MAE per view and variant, then MAE (n) per channel. Nothing here is fitted to
 the reference: it is read only to score. Exits with a message when the data is absent (users
 and CI do not have it).
 """
@@ -48,6 +50,7 @@ from core.io.motfile import write_angles  # noqa: E402
 from core.rig.landmark_rig import SEGMENTS, rig_rotations  # noqa: E402
 from core.tables import load_table  # noqa: E402
 from service.capture.estimators.mediapipe import Landmarks, MediaPipeLandmarker  # noqa: E402
+from service.capture.estimators.mediapipe_ensemble import ensemble_landmarks  # noqa: E402
 from service.capture.estimators.mediapipe_fit import observation_of  # noqa: E402
 from service.cli.process import _frames  # noqa: E402
 
@@ -89,11 +92,14 @@ def fitted_markers(fits: list[FitFrame], shape: BodyShape) -> np.ndarray:
     return out
 
 
-def variants(t: np.ndarray, marks: list[Landmarks | None], out: Path) -> tuple[dict[str, Path], np.ndarray]:
+def variants(t: np.ndarray, marks: list[Landmarks | None], out: Path, *, offline_only: bool = False
+             ) -> tuple[dict[str, Path], np.ndarray]:
     """Each variant's angles written as a .mot under ``out``, and the offline fit's markers."""
     files: dict[str, Path] = {}
     markers = np.full((len(t), 33, 3), np.nan)
-    for label, factor in (("offline", 0.9), ("offline f-30%", 0.63), ("offline f+30%", 1.17)):
+    focals = (("offline", 0.9),) if offline_only else (("offline", 0.9), ("offline f-30%", 0.63),
+                                                       ("offline f+30%", 1.17))
+    for label, factor in focals:
         obs = [None if m is None else observation_of(m, focal_factor=factor) for m in marks]
         seen = [o for o in obs if o is not None]
         shape = (estimate_shape(np.stack([o.world for o in seen]), np.stack([o.visibility for o in seen]))
@@ -103,6 +109,8 @@ def variants(t: np.ndarray, marks: list[Landmarks | None], out: Path) -> tuple[d
                                   np.stack([f.root for f in fits]))
         if label == "offline" and shape is not None:
             markers = fitted_markers(fits, shape)
+    if offline_only:
+        return files, markers
     fitter, R, root = BodyFitter(), [], []
     for ti, m in zip(t, marks, strict=True):
         if m is None:
@@ -165,18 +173,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--scorer", type=Path, default=DEFAULT_SCORER)
     ap.add_argument("--models", default="full,heavy", help="comma-separated MediaPipe models")
+    ap.add_argument("--no-ensemble", action="store_true", help="skip the full+heavy ensemble's block")
     a = ap.parse_args(argv)
     videos = sorted(a.data.glob("cam*.mp4"))
     if not videos or not a.scorer.is_file():
         print(f"no trial videos in {a.data} or no scorer at {a.scorer}: nothing to measure")
         return 0
     scorer = load_scorer(a.scorer)
-    for model in a.models.split(","):
-        for video in videos:
-            t, marks, spf = landmarks(video, model)
+    models = a.models.split(",")
+    for video in videos:
+        runs: dict[str, tuple[np.ndarray, list[Landmarks | None], float]] = {}
+        for model in models:
+            runs[model] = landmarks(video, model)
+        blocks = [(model, *runs[model], False) for model in models]
+        if not a.no_ensemble and "full" in runs and "heavy" in runs:
+            (t, full, spf_full), (_, heavy, spf_heavy) = runs["full"], runs["heavy"]
+            both = [ensemble_landmarks(f, h) for f, h in zip(full, heavy, strict=True)]
+            blocks.append(("full+heavy", t, both, spf_full + spf_heavy, True))
+        for model, t, marks, spf, offline_only in blocks:
             world = np.stack([np.full((33, 3), np.nan) if m is None else m.world[:, :3] for m in marks])
             with tempfile.TemporaryDirectory() as tmp:
-                files, markers = variants(t, marks, Path(tmp))
+                files, markers = variants(t, marks, Path(tmp), offline_only=offline_only)
                 scores = score(scorer, files, world, markers)
             report(video.stem, model, scores, spf)
     return 0

@@ -6,7 +6,9 @@ the command line pass around:
 - ``mediapipe`` (default): MediaPipe Pose ``full`` through the body-model fit (``core.bodyfit``);
 - ``mediapipe:MODEL`` with MODEL ``lite``, ``full`` or ``heavy``; ``mediapipe:rig`` or
   ``mediapipe:MODEL:rig``: the landmark rig instead of the fit (``core.rig``); ``:focal=F``:
-  the fit's focal length as F x the image's longer side (default 0.9);
+  the fit's focal length as F x the image's longer side (default 0.9); ``mediapipe:full+heavy``:
+  both models on every frame, one fit on their combined landmarks (offline only:
+  ``mediapipe_ensemble``);
 - ``onnx:PATH/TO/MANIFEST.json``: any ONNX body model.
 """
 
@@ -31,10 +33,13 @@ def create_estimator(spec: str = DEFAULT_ESTIMATOR) -> Estimator:
         if mp.rig:
             from service.capture.estimators.mediapipe import MediaPipePoseEstimator
             return MediaPipePoseEstimator(model=mp.model)
+        if len(mp.models) > 1:
+            from service.capture.estimators.mediapipe_ensemble import MediaPipeEnsembleFitEstimator
+            return MediaPipeEnsembleFitEstimator(models=mp.models, focal_factor=mp.focal_factor)
         from service.capture.estimators.mediapipe_fit import MediaPipeFitEstimator
         return MediaPipeFitEstimator(model=mp.model, focal_factor=mp.focal_factor)
     if kind == "onnx" and arg:
         from service.capture.estimators.onnx.estimator import OnnxEstimator
         return OnnxEstimator(arg)
-    raise EstimatorError(f"unknown estimator {spec!r}: expected 'mediapipe[:lite|full|heavy][:rig]' "
-                         f"or 'onnx:MANIFEST.json'")
+    raise EstimatorError(f"unknown estimator {spec!r}: expected 'mediapipe[:lite|full|heavy][:rig]', "
+                         f"'mediapipe:full+heavy' (offline) or 'onnx:MANIFEST.json'")

@@ -13,13 +13,31 @@ Intrinsics: ``focal_factor x`` the image's longer side, principal point at the c
 
 from __future__ import annotations
 
+from typing import Protocol
+
+import numpy as np
+
 from core.bodyfit import BodyFitter, Camera, FitFrame, FitSettings, observation
 from core.bodyfit.solver import Observation
 from core.rig.landmark_rig import LANDMARKS, SEGMENTS, rig_confidence
 from service.capture.estimators.mediapipe import Landmarks, MediaPipeLandmarker, _bad_image
 from service.frames import ImageFrame, RotationFrame, StreamInfo
 
-__all__ = ["MediaPipeFitEstimator", "fit_info", "observation_of", "rotation_frame"]
+__all__ = ["LandmarkSource", "MediaPipeFitEstimator", "fit_info", "observation_of", "rotation_frame"]
+
+
+class LandmarkSource(Protocol):
+    """What the fit needs of a landmarker: ``MediaPipeLandmarker`` or two of them together
+    (``mediapipe_ensemble.EnsembleLandmarker``)."""
+
+    last_model_s: float | None
+
+    @property
+    def model_name(self) -> str: ...
+
+    def detect(self, image: np.ndarray) -> Landmarks | None: ...
+
+    def close(self) -> None: ...
 
 
 def fit_info(model: str) -> StreamInfo:
@@ -44,11 +62,14 @@ def rotation_frame(info: StreamInfo, fit: FitFrame, lm: Landmarks, *, t: float, 
 
 
 class MediaPipeFitEstimator:
-    """MediaPipe Pose (``model``) + the causal body-model fit; call from one thread only."""
+    """MediaPipe Pose (``model``) + the causal body-model fit; call from one thread only.
+    ``landmarker``: another source of landmarks (then ``model`` only names the stream)."""
 
     def __init__(self, *, model: str = "full", max_width: int = 640, focal_factor: float = 0.9,
-                 camera: Camera | None = None, settings: FitSettings | None = None) -> None:
-        self.landmarker = MediaPipeLandmarker(model=model, max_width=max_width)
+                 camera: Camera | None = None, settings: FitSettings | None = None,
+                 landmarker: LandmarkSource | None = None) -> None:
+        self.landmarker: LandmarkSource = (MediaPipeLandmarker(model=model, max_width=max_width)
+                                           if landmarker is None else landmarker)
         self.focal_factor, self.camera = focal_factor, camera
         self.settings = settings
         self._fitter = BodyFitter(settings)
