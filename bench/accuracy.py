@@ -6,7 +6,7 @@ For each view (``cam*.mp4`` in ``--data``, default ``../shared/data/balancing-de
 MediaPipe model, MediaPipe runs once over the video (as ``python -m service process`` does: the
 same landmarker, frames and media times); then, from those landmarks:
 
-- ``offline``: the body-model fit over the whole recording (the ``service process`` default);
+- ``offline``: the body-model fit over the whole recording (``service process --mode offline``);
 - ``live``: the causal fit, as the live worker runs it;
 - ``offline f-30%`` / ``f+30%``: the offline fit with the assumed focal length changed;
 - ``rig``: the landmark rig (``mediapipe:rig``);
@@ -20,9 +20,10 @@ Every variant goes through the same extractor (6 Hz causal Butterworth) and is s
 trial's own scorer (``--scorer``, default ``../shared/tools/score_balancing.py``) at its best
 lag. With both full and heavy among ``--models``, a last block per view scores their ensemble
 (``mediapipe:full+heavy``: the offline fit on both models' combined landmarks, from the same
-MediaPipe runs). Printed: mean MAE per view and variant, then MAE (n) per channel. Nothing here is fitted to
-the reference: it is read only to score. Exits with a message when the data is absent (users
-and CI do not have it).
+MediaPipe runs): its ``offline`` row is what ``python -m service process VIDEO`` writes with its
+defaults, and ``full``'s ``live`` row what ``--mode live`` writes. Printed: mean MAE per view
+and variant, then MAE (n) per channel. Nothing here is fitted to the reference: it is read
+only to score. Exits with a message when the data is absent (users and CI do not have it).
 """
 
 from __future__ import annotations
@@ -94,12 +95,11 @@ def fitted_markers(fits: list[FitFrame], shape: BodyShape) -> np.ndarray:
 
 def variants(t: np.ndarray, marks: list[Landmarks | None], out: Path, *, offline_only: bool = False
              ) -> tuple[dict[str, Path], np.ndarray]:
-    """Each variant's angles written as a .mot under ``out``, and the offline fit's markers."""
+    """Each variant's angles written as a .mot under ``out``, and the offline fit's markers;
+    ``offline_only``: the offline fits alone (no live fit, no rig)."""
     files: dict[str, Path] = {}
     markers = np.full((len(t), 33, 3), np.nan)
-    focals = (("offline", 0.9),) if offline_only else (("offline", 0.9), ("offline f-30%", 0.63),
-                                                       ("offline f+30%", 1.17))
-    for label, factor in focals:
+    for label, factor in (("offline", 0.9), ("offline f-30%", 0.63), ("offline f+30%", 1.17)):
         obs = [None if m is None else observation_of(m, focal_factor=factor) for m in marks]
         seen = [o for o in obs if o is not None]
         shape = (estimate_shape(np.stack([o.world for o in seen]), np.stack([o.visibility for o in seen]))

@@ -87,11 +87,11 @@ def main() -> None:
     else:
         from core.io.recording import save_recording
         from service.assets import DEMO_CLIP
-        from service.capture.estimators import DEFAULT_ESTIMATOR, create_estimator
+        from service.capture.estimators import create_estimator, default_estimator
         from service.cli.process import process_file
 
         video = args.video or DEMO_CLIP
-        spec = args.estimator or DEFAULT_ESTIMATOR
+        spec = args.estimator or default_estimator(args.mode)
         estimator = create_estimator(spec)
         try:
             result = process_file(video, estimator, table=args.table, max_frames=args.max_frames,

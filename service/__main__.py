@@ -34,7 +34,13 @@ from core.io.motfile import write_angles
 from core.io.recording import RecordingError, save_recording
 from core.tables import SchemaError
 from service.assets import DEMO_CLIP
-from service.capture.estimators import DEFAULT_ESTIMATOR, EstimatorError, create_estimator
+from service.capture.estimators import (
+    DEFAULT_ESTIMATOR,
+    OFFLINE_ESTIMATOR,
+    EstimatorError,
+    create_estimator,
+    default_estimator,
+)
 from service.logs import install_redaction, redact_text
 from service.server.settings import ENV_PREFIX, Settings, SettingsError, add_arguments, settings_from
 from service.source_spec import NO_SOURCE, is_live
@@ -78,9 +84,10 @@ def parser() -> argparse.ArgumentParser:
     proc.add_argument("video", type=Path, help=f"video file (the bundled demo: {DEMO_CLIP})")
     proc.add_argument("--out", type=Path, required=True, help="angles: .mot (OpenSim) or .csv")
     proc.add_argument("--keypoints", type=Path, help="also write the raw estimator output (.npz recording)")
-    proc.add_argument("--estimator", default=DEFAULT_ESTIMATOR,
-                      help="'mediapipe' (default: full model + body-model fit, CPU), "
-                           "'mediapipe:lite|full|heavy[:rig]' or 'onnx:MANIFEST.json'")
+    proc.add_argument("--estimator",
+                      help=f"default '{OFFLINE_ESTIMATOR}' offline (both models, one body-model fit on "
+                           f"their mean image landmarks), '{DEFAULT_ESTIMATOR}' with --mode live (full "
+                           "model + fit); 'mediapipe:lite|full|heavy[:rig]' or 'onnx:MANIFEST.json'")
     proc.add_argument("--mode", choices=("offline", "live"), default="offline",
                       help="the body-model fit over the whole recording (default) or causal, as live")
     proc.add_argument("--table", help="calibration table (default: the estimator's own)")
@@ -97,7 +104,7 @@ def _process(args: argparse.Namespace) -> None:
 
     if args.out.suffix.lower() not in (".mot", ".sto", ".csv"):
         raise ValueError(f"--out: expected a .mot or .csv file name, got {args.out.name!r}")
-    estimator = create_estimator(args.estimator)
+    estimator = create_estimator(args.estimator or default_estimator(args.mode))
     try:
         result = process_file(args.video, estimator, table=args.table, max_frames=args.max_frames,
                               filter=FilterSpec(kind=args.filter, cutoff_hz=args.cutoff), mode=args.mode)

@@ -70,6 +70,9 @@ def estimate_file(path: str | Path, estimator: Estimator, *, max_frames: int | N
     ``mode`` (see module docstring) matters for the body-model fit only."""
     if mode not in MODES:
         raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+    if mode == "live" and getattr(estimator, "offline_only", False):
+        raise ValueError(f"{estimator.info.estimator}: offline only (two models a frame are too slow for "
+                         "live work); use --mode offline or a single model")
     if mode == "offline" and isinstance(estimator, MediaPipeFitEstimator):
         return _fit_offline(path, estimator, max_frames)
     return [estimator.estimate(frame) for frame in _frames(path, max_frames)]

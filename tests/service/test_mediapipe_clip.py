@@ -80,6 +80,7 @@ def test_the_command_line_writes_angles_and_a_re_extractable_recording(tmp_path:
     assert len(table.time) == 40 and "knee_angle_r" in table.labels
     rec = load_recording(raw)
     assert rec.table == "mediapipe_fit"
+    assert "full+heavy" in (rec.source or ""), rec.source  # offline's default: both models, one fit
     assert rec.keypoints is not None and rec.keypoints.shape == (40, 33, 3)
     again = subprocess.run([sys.executable, "-m", "core.extract", str(raw), "--out", str(csv), "--quiet"],
                            cwd=ROOT, capture_output=True, text=True, timeout=60)

@@ -6,13 +6,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.capture.estimators import EstimatorError, create_estimator
+from service.capture.estimators import (
+    DEFAULT_ESTIMATOR,
+    OFFLINE_ESTIMATOR,
+    EstimatorError,
+    create_estimator,
+    default_estimator,
+)
 from service.capture.estimators.mediapipe import Landmarks
 from service.capture.estimators.mediapipe_ensemble import OFFLINE_ONLY, ensemble_landmarks
 from service.capture.estimators.mediapipe_fit import MediaPipeFitEstimator
 from service.capture.worker import DEMO_CLIP
 from service.cli.process import estimate_file, process_file
 from service.estimator_spec import EstimatorSpecError, parse_mediapipe_spec
+from service.frames import ImageFrame
 from tests.service.test_mediapipe_models import require_model
 
 # -- the spec ---------------------------------------------------------------------------------
@@ -118,9 +125,16 @@ def test_service_process_fits_both_models_on_the_demo_clip() -> None:
 def test_the_live_path_reports_every_frame_offline_only() -> None:
     require_model("heavy")
     ensemble = create_estimator("mediapipe:full+heavy")
+    image = ImageFrame(image=np.zeros((360, 640, 3), dtype=np.uint8), t=0.0, index=0)
     try:
-        frames = estimate_file(DEMO_CLIP, ensemble, max_frames=3, mode="live")
+        frames = [ensemble.estimate(image) for _ in range(3)]  # as the live worker calls it
+        with pytest.raises(ValueError, match="offline only"):  # and a whole file, live, is refused
+            estimate_file(DEMO_CLIP, ensemble, max_frames=3, mode="live")
     finally:
         ensemble.close()
-    assert len(frames) == 3
     assert all(not f.valid and f.reason == OFFLINE_ONLY for f in frames)
+
+
+def test_service_process_uses_the_ensemble_offline_and_the_live_default_live() -> None:
+    assert default_estimator("offline") == OFFLINE_ESTIMATOR == "mediapipe:full+heavy"
+    assert default_estimator("live") == DEFAULT_ESTIMATOR

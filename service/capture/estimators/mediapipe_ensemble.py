@@ -78,6 +78,8 @@ class MediaPipeEnsembleFitEstimator(MediaPipeFitEstimator):
     """The body-model fit on two MediaPipe models' combined landmarks; offline only (``service
     process`` fits ``landmarker.detect``'s output over the whole recording)."""
 
+    offline_only = True  # ``service.cli.process`` refuses it in the live mode
+
     def __init__(self, *, models: Sequence[str] = ("full", "heavy"), max_width: int = 640,
                  focal_factor: float = 0.9, camera: Camera | None = None,
                  settings: FitSettings | None = None) -> None:
