@@ -23,11 +23,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections import deque
-from collections.abc import Awaitable, Callable, Coroutine, Generator
+from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from service.server.protocol import EncodedFrame, Format
+from service.server.resumed import Resumed
 
 __all__ = ["Broadcaster", "ClientStats", "Send", "Subscriber", "websocket_send"]
 
@@ -69,32 +70,6 @@ class ClientStats:
         self.recent_dropped += dropped
 
 
-class _Rest:
-    """The rest of a send coroutine that suspended on its first step (``Subscriber.send_now`` ran
-    it that far): awaiting this resumes it in the awaiting task, as if that task had started it."""
-
-    __slots__ = ("coro", "yielded")
-
-    def __init__(self, coro: Coroutine[Any, Any, None], yielded: Any) -> None:
-        self.coro, self.yielded = coro, yielded
-
-    def __await__(self) -> Generator[Any, Any, None]:
-        coro, value = self.coro, self.yielded  # what it yielded goes to the task (a future to wait on)
-        while True:
-            try:
-                received = yield value
-            except BaseException as exc:  # the task's cancellation (a timeout): into the send
-                try:
-                    value = coro.throw(exc)
-                except StopIteration:
-                    return
-            else:
-                try:
-                    value = coro.send(received)
-                except StopIteration:
-                    return
-
-
 class Subscriber:
     """One client's queue; the WebSocket endpoint runs ``send_loop`` for it."""
 
@@ -108,7 +83,7 @@ class Subscriber:
         self.closed_reason = ""  # set when the client must be closed with 1013 (too slow)
         self.ended = ""  # set when the stream itself ended (close with 1001 after the queue)
         self.send: Send | None = None  # the sender's, while it waits with nothing to send (module doc)
-        self.rest: _Rest | None = None  # a direct send that suspended: its sender finishes it first
+        self.rest: Resumed[None] | None = None  # a direct send that suspended: its sender finishes it first
         self.failed: Exception | None = None  # a direct send's error: its sender raises it
 
     @property
@@ -131,7 +106,7 @@ class Subscriber:
         except Exception as exc:  # e.g. the client went away: its sender ends with it
             self.failed = exc
         else:
-            self.rest = _Rest(coro, yielded)
+            self.rest = Resumed(coro, yielded)
         self.stats.note(False)
         self.wakeup.set()
 

@@ -32,8 +32,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import Coroutine, Generator
-from typing import Any, Generic, TypeVar, cast
+from collections.abc import Coroutine
+from typing import Any, TypeVar, cast
 
 from fastapi import APIRouter, WebSocket
 
@@ -58,6 +58,7 @@ from service.server.ingest.link import (
 )
 from service.server.ingest.pump import Slot
 from service.server.live import LiveStream
+from service.server.resumed import Resumed
 
 __all__ = ["router", "serve_ingest"]
 
@@ -154,7 +155,6 @@ async def serve_ingest(hub: IngestHub, websocket: WebSocket, ticket: str | None)
         log.info("ingest %s closed: %d frames, %d rejected", stream_id, link.accepted, link.rejected)
 
 
-
 async def _receive(coro: Coroutine[Any, Any, T]) -> tuple[T, bool]:
     """``(await coro, whether it completed without suspending)``: a message that was already
     buffered is received without the event loop running anything else, one that had to be
@@ -164,31 +164,4 @@ async def _receive(coro: Coroutine[Any, Any, T]) -> tuple[T, bool]:
         yielded = coro.send(None)
     except StopIteration as done:
         return cast(T, done.value), True
-    return await _Resumed(coro, yielded), False
-
-
-class _Resumed(Generic[T]):
-    """The rest of a coroutine that suspended on its first step: awaiting this resumes it in the
-    awaiting task (the future it yielded goes to the task, a cancellation into the coroutine)
-    and gives its result (``broadcast._Rest``, with the result)."""
-
-    __slots__ = ("coro", "yielded")
-
-    def __init__(self, coro: Coroutine[Any, Any, T], yielded: Any) -> None:
-        self.coro, self.yielded = coro, yielded
-
-    def __await__(self) -> Generator[Any, Any, T]:
-        coro, value = self.coro, self.yielded
-        while True:
-            try:
-                received = yield value
-            except BaseException as exc:  # the task's cancellation: into the coroutine
-                try:
-                    value = coro.throw(exc)
-                except StopIteration as done:
-                    return cast(T, done.value)
-            else:
-                try:
-                    value = coro.send(received)
-                except StopIteration as done:
-                    return cast(T, done.value)
+    return await Resumed(coro, yielded), False
