@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar, cast
 
 import calibrations
 from core.calibration.thresholds import DEFAULT_THRESHOLDS, ValidationThresholds
@@ -208,9 +208,8 @@ class Table:
 
 
 def load_skeleton(path: str | Path) -> Skeleton:
-    """Read and validate a skeleton file."""
-    p = Path(path)
-    return parse_skeleton(_read_json(p), doc=p.name)
+    """Read and validate a skeleton file (parsed once per version of the file, ``_parsed``)."""
+    return _parsed("skeleton", Path(path), lambda p: parse_skeleton(_read_json(p), doc=p.name))
 
 
 def parse_skeleton(data: Any, *, doc: str = "skeleton") -> Skeleton:
@@ -239,7 +238,7 @@ def shipped_skeletons() -> dict[str, Path]:
     """Body model name -> skeleton file, for every file in ``calibrations/skeletons``."""
     found: dict[str, Path] = {}
     for p in sorted(SKELETONS_DIR.glob("*.json")):
-        body_model = _read_json(p).get("body_model")
+        body_model = _parsed("body_model", p, lambda q: _read_json(q).get("body_model"))
         if isinstance(body_model, str):
             found[body_model] = p
     return found
@@ -273,7 +272,9 @@ def load_table(name_or_path: str | Path, *, skeleton: Skeleton | None = None) ->
         if str(name_or_path) not in tables:
             raise SchemaError(f"no table {str(name_or_path)!r}: shipped are {sorted(tables)}")
         p = tables[str(name_or_path)]
-    return parse_table(_read_json(p), doc=p.name, skeleton=skeleton, source_path=str(p))
+    if skeleton is not None:
+        return parse_table(_read_json(p), doc=p.name, skeleton=skeleton, source_path=str(p))
+    return _parsed("table", p, lambda q: parse_table(_read_json(q), doc=q.name, source_path=str(q)))
 
 
 def parse_table(
@@ -497,6 +498,32 @@ def _check_unique(top: Field, names: list[str], what: str) -> None:
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         raise top.fail(f"duplicate {what}(s) {dup}", "joints")
+
+
+_T = TypeVar("_T")
+#: (kind, path) -> ((mtime ns, size) of the file when parsed, what ``parse`` made of it)
+_PARSED: dict[tuple[str, str], tuple[tuple[int, int], object]] = {}
+_PARSED_MAX = 256
+
+
+def _parsed(kind: str, path: Path, parse: Callable[[Path], _T]) -> _T:
+    """``parse(path)``, made once per version of the file (its modification time and size) and
+    shared: tables and skeletons are immutable once loaded, and every live stream that starts
+    loads its table twice (its hello, its extractors), about 5 ms a parse. A file changed on disk
+    is parsed again; one that fails to parse is not kept (the next call raises again)."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise SchemaError(f"{path}: no such file") from None
+    key, stamp = (kind, str(path)), (st.st_mtime_ns, st.st_size)
+    hit = _PARSED.get(key)
+    if hit is not None and hit[0] == stamp:
+        return cast(_T, hit[1])
+    value = parse(path)
+    if len(_PARSED) >= _PARSED_MAX:
+        _PARSED.clear()
+    _PARSED[key] = (stamp, value)
+    return value
 
 
 def _read_json(path: Path) -> Any:
