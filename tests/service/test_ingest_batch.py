@@ -11,6 +11,7 @@ import math
 
 import msgpack
 import numpy as np
+import pytest
 
 from service.server.ingest.decoders import FrameError, LandmarkDecoder
 from service.server.ingest.hello import parse_hello
@@ -60,7 +61,7 @@ def alone() -> list[list[LiveFrame | str]]:
     return out
 
 
-async def pumped() -> tuple[list[list[LiveFrame | str]], int]:
+async def pumped() -> tuple[list[list[LiveFrame | str]], FramePump]:
     """The same frames offered to one pump, every stream's frame ``k`` at once."""
     pump = FramePump()
     out: list[list[LiveFrame | str]] = [[] for _ in range(STREAMS)]
@@ -80,13 +81,18 @@ async def pumped() -> tuple[list[list[LiveFrame | str]], int]:
             if all(len(o) == k + 1 for o in out):
                 break
         assert all(len(o) == k + 1 for o in out), f"frame {k} was not processed on every stream"
-    return out, pump.batches
+    return out, pump
 
 
 def test_pumped_streams_get_the_frames_each_would_get_alone() -> None:
     want = alone()
-    got, batches = in_thread(pumped())
-    assert batches >= FRAMES  # every frame k went as one batch of all streams (or more, on a slow loop)
+    got, pump = in_thread(pumped())
+    assert pump.batches >= FRAMES  # every frame k went as one batch of all streams (or more, on a slow loop)
+    # every round is on record for admission's price: its frames and its stages' seconds
+    rounds = pump.rounds_in(60.0)
+    assert len(rounds) == pump.batches and sum(n for n, _ in rounds) == STREAMS * FRAMES
+    assert all(spent > 0 for _, spent in rounds)
+    assert sum(spent for _, spent in rounds) == pytest.approx(pump.work_s(), rel=1e-9)
     extracted = 0
     for g_stream, w_stream in zip(got, want, strict=True):
         assert len(g_stream) == len(w_stream) == FRAMES

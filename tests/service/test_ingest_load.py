@@ -392,6 +392,33 @@ def test_headroom_prices_a_stream_at_the_pumps_marginal_cost() -> None:
     assert idle.cost(4) == pytest.approx(0.05) and idle.cost(0) == cfg.default_cost
 
 
+def test_headroom_prices_a_frame_beyond_the_rounds_fixed_parts() -> None:
+    """Rounds of 2-8 frames that cost 0.6 ms each plus 0.1 ms a frame (the rig's and the
+    extraction's calls, then their per-frame part): the average frame costs 0.22 ms, a frame
+    more 0.1 ms, so the pump's part of a stream's price is 0.1 / 0.22 of the average's, and a
+    stream costs (1.5 - 1 + 0.45) x work / streams; rounds all of one size, or too few of them,
+    give the average (ratio 1), and the ratio never falls under ``min_ratio``."""
+    cfg = HeadroomConfig(max_busy=0.85, overhead=1.5)
+    sizes = [2, 3, 4, 5, 6, 7, 8] * 5
+    rounds = [(n, 0.0006 + 0.0001 * n) for n in sizes]
+    clocks = FakeClocks()
+    room = Headroom(cfg, cpu_clock=clocks.cpu, work_clock=clocks.work, round_probe=lambda window: rounds)
+    plain = Headroom(cfg, cpu_clock=clocks.cpu, work_clock=clocks.work)
+    clocks.run(room, 1.0, busy=0.4, work=0.1)
+    average = sum(w for _, w in rounds) / sum(sizes)
+    assert average == pytest.approx(0.00022)
+    assert room.marginal_ratio() == pytest.approx(0.0001 / average)
+    assert room.cost(20) == pytest.approx((0.5 + 0.0001 / average) * 0.1 / 20)
+    clocks.run(plain, 1.0, busy=0.4, work=0.1)
+    assert plain.marginal_ratio() == 1.0 and plain.cost(20) == pytest.approx(1.5 * 0.1 / 20)
+    assert (sum(v is None for v in _admitted(room, clocks, 20, 80))
+            > sum(v is None for v in _admitted(plain, clocks, 20, 80)))
+    for few in ([(4, 0.001)] * 30, rounds[:cfg.min_rounds - 1]):
+        assert Headroom(cfg, round_probe=lambda window, few=few: few).marginal_ratio() == 1.0
+    flat = [(n, 0.001) for n in sizes]  # a round costs the same whatever its size
+    assert Headroom(cfg, round_probe=lambda window: flat).marginal_ratio() == cfg.min_ratio
+
+
 def _own_room(config: HeadroomConfig, clocks: FakeClocks) -> Headroom:
     return Headroom(config, cpu_clock=clocks.cpu, work_clock=clocks.work, wait_probe=lambda window: 0.0,
                     steady_work_clock=clocks.steady_work, steady_streams_clock=clocks.steady_streams)

@@ -31,14 +31,20 @@ A stream is priced at its **marginal** cost (``cost``): the pump's measured time
 the open streams' frame rate (``work / streams``), times ``overhead`` for what each frame costs
 outside the pump's stages (the socket's receive and send, the landmark checks: bench/ingest.py
 measured 0.24 ms of CPU a frame for 0.16 ms in the stages at 100 patients), and never more than
-``busy / streams``. The replica's whole CPU over its open streams, the rule before, also charged
-the base load (the replay stream, the sampler, the rounds' fixed costs) to each stream: several
-times the marginal cost with few streams open, so a replica refused patients while most of its
-core was idle (84 of 100 admitted at 70 % busy). Without a work clock, or before the pump has
-timed a frame, the price is ``busy / streams``, or ``default_cost`` while no stream is open.
-The price matters only for the admissions not yet felt: the ceiling and the wait are what bound
-the admitted streams' latency (docs/scaling.md "Ingest admission"); the lag guard covers a loop
-that stalls. A refused stream is closed with 1013 and may try again later (docs/protocol.md).
+``busy / streams``. The pump's part is its time per frame *beyond the rounds' fixed parts*
+(``marginal_ratio``: the slope of a round's time on its frames, least squares over the window's
+rounds from ``round_probe``, over the average; the rig's and the extraction's calls cost about 0.5
+ms a round whatever its size): with few streams a round holds a few frames, so the average frame
+carries most of a call (0.6-0.8 ms a frame at 20 patients against 0.25 at 100) and a 20-a-second
+ramp of new patients was refused at 61-64 % busy. The replica's whole CPU over its open streams,
+the rule before that, also charged the base load (the replay stream, the sampler, the rounds' fixed
+costs) to each stream: several times the marginal cost with few streams open, so a replica refused
+patients while most of its core was idle (84 of 100 admitted at 70 % busy). Without a work clock,
+or before the pump has timed a frame, the price is ``busy / streams``, or ``default_cost`` while no
+stream is open. The price matters only for the admissions not yet felt: the ceiling and the wait
+are what bound the admitted streams' latency (docs/scaling.md "Ingest admission"); the lag guard
+covers a loop that stalls. A refused stream is closed with 1013 and may try again later
+(docs/protocol.md).
 
 **The first streams** (``IngestConfig.min_ingest_streams``, 8) skip that verdict, but not their
 own measured cost (``own_verdict(streams)``): refuse when ``streams + 1`` streams at the
@@ -66,8 +72,10 @@ from __future__ import annotations
 import asyncio
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+
+import numpy as np
 
 __all__ = ["Headroom", "HeadroomConfig"]
 
@@ -85,6 +93,8 @@ class HeadroomConfig:
     interval_s: float = 0.05
     default_cost: float = 0.01  # a stream's share of a core before any is measured (1 %)
     overhead: float = 1.5
+    min_rounds: int = 10  # rounds in the window for ``marginal_ratio`` (fewer: the average)
+    min_ratio: float = 0.2  # the marginal time per frame over the average, at least
     max_wait_ms: float = 80.0
     max_own: float = 0.75
 
@@ -107,12 +117,14 @@ class Headroom:
                  cpu_clock: Callable[[], float] = time.process_time,
                  work_clock: Callable[[], float] | None = None,
                  wait_probe: Callable[[float], float] | None = None,
+                 round_probe: Callable[[float], Sequence[tuple[int, float]]] | None = None,
                  steady_work_clock: Callable[[], float] | None = None,
                  steady_streams_clock: Callable[[], float] | None = None) -> None:
         self.config = config or HeadroomConfig()
         self._cpu_clock = cpu_clock
         self.work_clock = work_clock  # the hub sets its pump's (``FramePump.work_s``)
         self.wait_probe = wait_probe  # ... and ``FramePump.longest_wait_s`` (seconds in a window)
+        self.round_probe = round_probe  # ... ``FramePump.rounds_in``: (frames, seconds) per round
         self.steady_work_clock = steady_work_clock  # ... ``FramePump.steady_work_s``
         self.steady_streams_clock = steady_streams_clock  # ... ``FramePump.steady_streams_s``
         # (time, cpu s, work s, lag ms, steady work s, steady stream-seconds)
@@ -179,7 +191,25 @@ class Headroom:
         work = self.work()
         if not work:  # no work clock, or no frame timed yet: the average, an over-estimate
             return average
-        return min(average, cfg.overhead * work / streams)
+        return min(average, (cfg.overhead - 1.0 + self.marginal_ratio()) * work / streams)
+
+    def marginal_ratio(self) -> float:
+        """The pump's time per frame beyond its rounds' fixed parts over its average time per
+        frame, in [``min_ratio``, 1]: the least-squares slope of the window's rounds' seconds on
+        their frames, over their total seconds per frame; 1 (the average) without a round probe,
+        with under ``min_rounds`` rounds, or when their sizes hardly differ (a spread under one
+        frame: no slope to read)."""
+        cfg = self.config
+        rounds = self.round_probe(cfg.window_s) if self.round_probe is not None else ()
+        if len(rounds) < cfg.min_rounds:
+            return 1.0
+        data = np.array(rounds, dtype=np.float64)
+        n, spent = data[:, 0], data[:, 1]
+        if n.std() < 1.0 or spent.sum() <= 0.0:
+            return 1.0
+        slope = float(np.cov(n, spent, bias=True)[0, 1] / n.var())
+        ratio = slope * float(n.sum()) / float(spent.sum())
+        return min(1.0, max(cfg.min_ratio, ratio))
 
     def stream_price(self) -> float | None:
         """A started stream's share of a core: the pump's seconds on started streams' frames per

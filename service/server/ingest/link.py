@@ -157,7 +157,7 @@ class IngestHub:
         self.pump = FramePump()  # latest-wins, batched processing of the ingest streams' frames
         # admission prices a stream by the pump's time per frame and reads how long frames wait
         self.headroom = Headroom(self.config.headroom, work_clock=self.pump.work_s,
-                                 wait_probe=self.pump.longest_wait_s,
+                                 wait_probe=self.pump.longest_wait_s, round_probe=self.pump.rounds_in,
                                  steady_work_clock=self.pump.steady_work_s,
                                  steady_streams_clock=self.pump.steady_streams_s)
         self.skipped_closed = 0  # frames skipped on ingest connections that have closed

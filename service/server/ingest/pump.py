@@ -113,6 +113,9 @@ class FramePump:
         #: (``time.monotonic()`` at a round's end, the seconds its oldest frame spent in the server:
         #: from ``offer`` to the round's end) of the last rounds (admission reads them, ``Headroom``)
         self.waits: deque[tuple[float, float]] = deque(maxlen=512)
+        #: (``time.monotonic()`` at a round's end, its frames, the seconds its stages took) of the
+        #: last rounds: admission reads what a frame costs beyond the rounds' fixed parts
+        self.rounds: deque[tuple[float, int, float]] = deque(maxlen=512)
         self._steady_work_s = 0.0
         self._steady: set[Slot] = set()  # open slots past their first ``WARM_FRAMES``
         self._streams_s = 0.0  # stream-seconds of ``_steady`` up to ``_streams_at`` (monotonic)
@@ -146,6 +149,12 @@ class FramePump:
         in the rounds that ended within the last ``window_s`` (0 when none did)."""
         since = time.monotonic() - window_s
         return max((wait for end, wait in self.waits if end >= since), default=0.0)
+
+    def rounds_in(self, window_s: float) -> list[tuple[int, float]]:
+        """``(frames, seconds of the stages)`` of the rounds that ended within the last
+        ``window_s`` (admission's round probe, ``Headroom.marginal_ratio``)."""
+        since = time.monotonic() - window_s
+        return [(frames, spent) for end, frames, spent in self.rounds if end >= since]
 
     def open(self, slot: Slot) -> Slot:
         """Start the task if it is not running (on the running loop); returns ``slot``."""
@@ -196,12 +205,14 @@ class FramePump:
             taken = [(slot, seq, frame) for slot in batch for seq, frame in slot.fresh(now)]
             if taken:
                 self.batches += 1
+                work = self.work_s()
                 try:
                     await self._process(taken)
                 except Exception:  # a bug: the pump must go on for every other stream
                     log.exception("ingest pump: a batch of %d frames failed", len(taken))
                 end = time.monotonic()
                 self.waits.append((end, end - oldest))
+                self.rounds.append((end, len(taken), self.work_s() - work))
 
     async def _process(self, taken: list[tuple[Slot, int, Pending]]) -> None:
         stage = self.stage_s
