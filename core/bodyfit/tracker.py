@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from core.bodyfit.armlengths import DEFAULT_ARM_LENGTHS, ArmLengths, ArmLengthSettings, image_extent
 from core.bodyfit.arms import ARMS
 from core.bodyfit.contact import ContactSettings
 from core.bodyfit.hypotheses import DEFAULT_ARM_CHOICE, ArmChoice, choose_arms
@@ -119,8 +120,13 @@ class BodyFitter:
     def __init__(self, settings: FitSettings | None = None, *, shape: BodyShape | None = None,
                  limits: JointLimits | None = None, shape_every: int = 15, shape_window: int = 900,
                  max_cost: float = 25.0, arm_choice: ArmChoice | None = DEFAULT_ARM_CHOICE,
-                 ground: ContactSettings | None = None) -> None:
+                 ground: ContactSettings | None = None,
+                 arm_lengths: ArmLengthSettings | None = DEFAULT_ARM_LENGTHS) -> None:
         self.settings = settings or FitSettings()
+        #: the arms' lengths from the image seen so far (``core.bodyfit.armlengths``); None: the
+        #: world landmarks' (a given ``shape`` is never changed)
+        self._arms = None if arm_lengths is None or shape is not None else ArmLengths(
+            arm_lengths, window=shape_window)
         #: ground contact from the frames seen so far (``core.bodyfit.livecontact``); None: off
         self._ground = None if ground is None else LiveContact(ground, window=shape_window)
         self.arm_choice = arm_choice
@@ -212,6 +218,9 @@ class BodyFitter:
         self._last, self._last_t = pose, t
         if live is not None:
             live.update(posed.markers if free is None else free.markers)
+        if self._arms is not None:
+            self._arms.add(image_extent(obs.image, obs.visibility, posed.markers, obs.camera.f,
+                                        self.settings.min_visibility))
         R = RIG_FROM_MEDIAPIPE @ posed.R
         root = RIG_FROM_MEDIAPIPE @ posed.origin[0]
         return FitFrame(t=t, R=R, root=root, pose=pose, cost=per, valid=True)
@@ -239,6 +248,8 @@ class BodyFitter:
                         reason=reason)
 
     def _missing(self, t: float, reason: str) -> FitFrame:
+        if self._arms is not None:  # no fitted frame: the image lengths' frame-to-frame steps skip it
+            self._arms.gap()
         return self.missing(t, reason)
 
     def _update_shape(self, obs: Observation) -> None:
@@ -256,5 +267,8 @@ class BodyFitter:
             return
         n = min(self._frames, self._window)
         shape = estimate_shape(self._world_buf[:n], self._vis_buf[:n])
+        if shape is not None and self._arms is not None:
+            upper, fore = self._arms.blended(shape.upper_arm, shape.forearm)
+            shape = replace(shape, upper_arm=upper, forearm=fore)
         if shape is not None and (self._kin is None or shape != self._kin.shape):
             self._kin = Kinematics(shape)
