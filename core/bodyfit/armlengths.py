@@ -7,22 +7,24 @@ learnt at 0.31-0.33), and a bone too long for its image is tilted out of the ima
 the elbow angle reads. The image does not have that error. A bone's image extent back-projected
 at its fitted depth,
 
-    l_t = |p_b - p_a| z_t / f        (pixels, the fitted depth of the bone's midpoint, focal length)
+    l_t = |p_b - p_a| z_t / f    (p: pixels; z: the bone's midpoint's fitted depth; f: focal length)
 
 is its extent across the optical axis, ``L sqrt(1 - uz_t^2)``: a lower bound of its length
 ``L`` (plus the image noise), reached whenever the bone lies in the image plane. So over the
 frames seen so far a high quantile of ``l_t`` estimates ``L``: a bone that crosses the image
 plane now and then is read at its length, and a bone that never leaves foreshortening is read
-short, never long (beyond the noise), the error a too-short arm makes being the milder one (the
-fit cannot stretch a bone to its image, it leaves a residual; a too-long bone must tilt).
-Both sides are pooled, as the skeleton's lengths are (``core.bodyfit.skeleton.estimate_shape``).
+short, never long (beyond the noise). The elbows prefer that error (a too-long bone must tilt;
+a too-short one leaves an image residual), the hips do not (the synthetic side raise's hips
+read worse with a shorter arm; docs/bodyfit.md, "The arms"). Both sides are pooled, as the
+skeleton's lengths are (``core.bodyfit.skeleton.estimate_shape``); the fitted depth carries the
+fit's own scale, so the length agrees with the image at the depth the fit puts the body.
 
 The quantile of noisy samples sits above the bound by about ``z_q`` times the sample noise where
 the bone is in the plane; the noise is estimated from the samples' own second differences from
 frame to frame (``x_{t+1} - 2 x_t + x_{t-1}``: six times the noise's variance, none of a steady
 motion; 1.4826 x their median absolute value / sqrt 6) and ``noise_gain`` of ``z_q`` times it is
 taken off. Where the bone only nears the plane the quantile already sits below its length and
-the correction makes it shorter still: the estimate errs short, the milder error.
+the correction makes it shorter still: the estimate errs short.
 """
 
 from __future__ import annotations

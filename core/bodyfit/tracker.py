@@ -115,7 +115,10 @@ class BodyFitter:
     default): not at all; a frame given ``prior`` or ``contact`` (the offline smoother's passes)
     does not use it. Off by default: on the dev views it helps the live fit (16.6 / 14.5 ->
     13.6 / 14.4) but on the grounded synthetic squat at 30 deg it hurts (6.5 -> 7.0) and its
-    cost per frame sits at the fit's 5 ms p99 budget (docs/bodyfit.md)."""
+    cost per frame sits at the fit's 5 ms p99 budget (docs/bodyfit.md). ``arm_lengths``: the
+    arms' lengths from the image seen so far (``core.bodyfit.armlengths``), None (the default):
+    the world landmarks'; off by default: the synthetic elbows improve (11.7 -> 9.0 deg) but the
+    side raise's hips at 30 deg get worse (docs/bodyfit.md, "The arms")."""
 
     def __init__(self, settings: FitSettings | None = None, *, shape: BodyShape | None = None,
                  limits: JointLimits | None = None, shape_every: int = 15, shape_window: int = 900,
