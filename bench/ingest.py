@@ -1,7 +1,7 @@
 """Ingest load: N simulated patients push MediaPipe world landmarks at 30 Hz to ``WS /ws/ingest``.
 
     .venv/bin/python bench/ingest.py [--patients 0 20 50 100 150] [--fit 5 10] [--seconds 10] [--nice -19]
-        [--baseline DIR] [--profile DIR] [--json FILE]
+        [--source replay|none] [--baseline DIR] [--profile DIR] [--json FILE]
 
 The landmarks are real: MediaPipe Pose (``service.capture.estimators.mediapipe``, model ``full``)
 run once over the bundled clip ``service/assets/demo_walk.mp4`` and cached in
@@ -13,7 +13,8 @@ For each patient count, in this one run:
 1. the service (``create_app``, its replay source at 60 frames/s as ``python -m service serve``
    has one, no session recording, ``--no-auth``) runs under uvicorn (uvloop, websockets-sansio,
    deflate off, as bench/fanout.py) in its own process pinned to ``--server-core``; the replay
-   worker inherits that core;
+   worker inherits that core (``--source none``: no replay stream and no worker, an API replica
+   as deploy/compose.yaml runs them);
 2. a load process pinned to ``--client-core`` (uvloop) opens the patients at ``--ramp`` per
    second, each sending its hello (the landmark rig: no ``image_size``; ``--fit``: the
    body-model fit, with image landmarks and the clip's image size) and, once ``ready``, one
@@ -31,7 +32,10 @@ process (``skipped`` in the acks; 0 where the server does not report it). CPU: u
 /proc over the window as a fraction of one core: the server process (all threads), its children
 (the replay worker), the load process. ``ms/frame``: the server's CPU over the window less its
 CPU with no patient (the same server's, over ``--idle`` s before the patients open), per frame
-sent ("-" for 0 patients).
+sent ("-" for 0 patients). ``other``: the server core's busy time (/proc/stat) less the server's
+and its children's, so what else ran on that core; ``steal``: the time the hypervisor ran
+another machine instead of that core (a shared virtual machine: the server's latency grows while
+its own CPU reads low). A row with either over a few per cent measured a contended core.
 Stages (the line under each row): the server's own seconds per frame in the window, by stage:
 the landmark checks (``decode``, timed around ``LandmarkDecoder.check``), the rig, the fit, the
 extraction and the rest of publishing (``FramePump.stage_s``; absent in older code), the garbage
@@ -49,6 +53,7 @@ import asyncio
 import contextlib
 import gc
 import json
+import math
 import os
 import re
 import socket
@@ -150,8 +155,9 @@ def serve(spec: dict[str, Any]) -> None:
     data = Path(spec["data_dir"])
     app = create_app(settings=Settings(no_auth=True, instance=f"ingest-bench-{os.getpid()}", port=port,
                                        data_dir=data),
-                     source=WorkerConfig(source=f"replay:{RECORDING}", table="soma_gemx", replay_speed=2.0,
-                                         loop=True), keys=None, store=SqliteStore(data))
+                     source=(WorkerConfig(source="none") if spec.get("source") == "none" else
+                             WorkerConfig(source=f"replay:{RECORDING}", table="soma_gemx", replay_speed=2.0,
+                                          loop=True)), keys=None, store=SqliteStore(data))
     hub = app.state.ingest
     if hub.config.max_ingest_streams < spec["max_streams"]:  # today's fixed cap would refuse the load
         hub.config = IngestConfig(max_ingest_streams=spec["max_streams"])
@@ -426,11 +432,13 @@ async def load(spec: dict[str, Any]) -> dict[str, Any]:
     me = os.getpid()
     m0 = time.monotonic()
     cpu0 = proc_cpu(server_pid), {c: proc_cpu(c) for c in kids}, proc_cpu(me)
+    core0 = core_times(spec["server_core"])
     load0 = loadavg()
     st0 = await asyncio.to_thread(fetch_stages, spec["port"])
     await asyncio.sleep(spec["seconds"])
     m1 = time.monotonic()
     cpu1 = proc_cpu(server_pid), {c: proc_cpu(c) for c in kids}, proc_cpu(me)
+    core1 = core_times(spec["server_core"])
     st1 = await asyncio.to_thread(fetch_stages, spec["port"])
     done = max(1, st1["frames"] - st0["frames"])
     stage_ms = {k: (st1[k] - st0[k]) / done * 1e3 for k in ("rig", "fit", "extract", "publish", "gc")
@@ -472,7 +480,21 @@ async def load(spec: dict[str, Any]) -> dict[str, Any]:
             "frames_per_s": sent / wall, "skipped": skipped,
             "errors": sum(p.errors for _, p in admitted),
             "first_error": next((p.close_reason for _, p in admitted if p.close_reason), ""),
-            "ramp_s": ramp_s, "loadavg": load0, "stage_ms": stage_ms, "frames_per_batch": per_batch}
+            "ramp_s": ramp_s, "loadavg": load0, "stage_ms": stage_ms, "frames_per_batch": per_batch,
+            "core_busy": (core1[0] - core0[0]) / wall, "core_steal": (core1[1] - core0[1]) / wall}
+
+
+def core_times(core: int) -> tuple[float, float]:
+    """``(busy, steal)`` seconds so far of CPU ``core`` (/proc/stat: busy is every state but idle,
+    iowait and steal; steal is time the hypervisor gave another machine while this one had work)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    with open("/proc/stat") as f:
+        for line in f:
+            name, *fields = line.split()
+            if name == f"cpu{core}":
+                v = [int(x) for x in fields]
+                return (sum(v[:8]) - v[3] - v[4] - v[7]) / tick, v[7] / tick
+    return math.nan, math.nan
 
 
 def run_load(spec: dict[str, Any]) -> None:
@@ -488,7 +510,7 @@ def run_one(args: argparse.Namespace, patients: int, fit: bool, tree: Path = ROO
     """One count on the service of ``tree`` (this checkout, or ``--baseline``)."""
     env = dict(os.environ, PYTHONPATH=str(tree) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     with tempfile.TemporaryDirectory(prefix="ingest-bench-") as data:
-        spec = {"core": args.server_core, "nice": args.nice, "data_dir": data,
+        spec = {"core": args.server_core, "nice": args.nice, "data_dir": data, "source": args.source,
                 "max_streams": max(1000, patients),
                 "profile": str(Path(args.profile).resolve() / f"server-{patients}{'-fit' if fit else ''}-"
                                f"{tree.name}.prof") if args.profile else ""}
@@ -504,7 +526,7 @@ def run_one(args: argparse.Namespace, patients: int, fit: bool, tree: Path = ROO
                 raise SystemExit("the service did not start (see --logs)")
             port = int(line[1])
             deadline = time.monotonic() + 60
-            while True:  # the replay worker is up and frames flow
+            while args.source == "replay":  # the replay worker is up and frames flow
                 with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=5) as r:
                     if json.load(r)["streams"]["live"]["frames"] > 0:
                         break
@@ -513,7 +535,8 @@ def run_one(args: argparse.Namespace, patients: int, fit: bool, tree: Path = ROO
                 time.sleep(0.1)
             lspec = {"core": args.client_core, "nice": args.nice, "port": port, "patients": patients,
                      "fit": fit, "ramp": args.ramp, "warmup": args.warmup, "seconds": args.seconds,
-                     "server_pid": srv.pid, "cache": str(args.cache), "idle": args.idle}
+                     "server_pid": srv.pid, "server_core": args.server_core, "cache": str(args.cache),
+                     "idle": args.idle}
             ld = subprocess.run([sys.executable, __file__, "--role", "load", "--spec", json.dumps(lspec)],
                                 capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
             lines = [x for x in ld.stdout.splitlines() if x.startswith("RESULT ")]
@@ -532,7 +555,7 @@ def run_one(args: argparse.Namespace, patients: int, fit: bool, tree: Path = ROO
 
 
 HEADER = ("code    path  offered admitted refused  srvCPU worker client  delivered  p50 ms  p99 ms   max ms  "
-          "skipped  ms/frame  load")
+          "skipped  ms/frame  load  other steal")
 
 
 def row(r: dict[str, Any], code: str) -> str:
@@ -543,10 +566,12 @@ def row(r: dict[str, Any], code: str) -> str:
         per = f"{(r['server_cpu_s'] - r['idle_cpu'] * r['window_s']) / r['sent'] * 1e3:.3f}"
     refused = sum(r["refused"].values())
     path = "fit" if r["fit"] else "rig"
+    r["other_cpu"] = r["core_busy"] - r["server_cpu"] - r["children_cpu"]  # anything else on the core
     return (f"{code:6s}  {path:4s}  {r['patients']:7d} {r['admitted']:8d} {refused:7d}  "
             f"{100 * r['server_cpu']:5.1f}% {100 * r['children_cpu']:5.1f}% {100 * r['client_cpu']:5.1f}%  "
             f"{100 * r['delivered']:8.1f}%  {r['p50']:6.1f}  {r['p99']:6.1f}  {r['max']:7.1f}  "
-            f"{r['skipped']:7d}  {per:>8s}  {r['loadavg']:4.1f}")
+            f"{r['skipped']:7d}  {per:>8s}  {r['loadavg']:4.1f}  {100 * r['other_cpu']:4.1f}% "
+            f"{100 * r['core_steal']:4.1f}%")
 
 
 def main() -> None:
@@ -565,6 +590,9 @@ def main() -> None:
     ap.add_argument("--baseline", type=Path, default=None,
                     help="another checkout (e.g. git archive of an older commit): each count is run on its "
                          "service first, then on this one's, in the same run")
+    ap.add_argument("--source", choices=("replay", "none"), default="replay",
+                    help="the service's own source: the replay stream at 60 frames/s, as `service serve` has "
+                         "by default, or none (`--source none`: an API replica, as in deploy/compose.yaml)")
     ap.add_argument("--server-core", type=int, default=0)
     ap.add_argument("--client-core", type=int, default=1)
     ap.add_argument("--nice", type=int, default=0,
