@@ -428,12 +428,17 @@ def test_the_first_streams_are_refused_once_their_own_price_would_fill_the_core(
     """``own_verdict`` (below ``min_ingest_streams``): 3 body-model fit streams at 14 % of a core
     each; a 5th (4 open) fits under 75 % (70 %), a 6th (5 open, 84 %) does not, even though the
     process reads only 50 % busy; a stream that starts without a price (under 0.1 stream-seconds
-    in the window) is admitted whatever is open, and the first always is."""
+    in the window) counts at ``unpriced_cost`` (the fit's 15 %: at most 5 start unmeasured), and
+    the first always is admitted."""
     cfg = HeadroomConfig(max_busy=0.85, max_own=0.75)
     clocks = FakeClocks()
     room = _own_room(cfg, clocks)
     clocks.run(room, 0.3, busy=0.5, work=0.4, started=0)
-    assert room.stream_price() is None and room.own_verdict(7, now=clocks.now) is None  # not priced yet
+    assert room.stream_price() is None  # not priced yet: a burst of streams counts at 15 % each
+    assert [room.own_verdict(n, now=clocks.now) is None for n in range(7)] == [True] * 5 + [False] * 2
+    reason = room.own_verdict(5, now=clocks.now)
+    assert reason is not None and "5 streams at 15 % of a core each until one is measured" in reason, reason
+    room.refused = 0
     clocks.run(room, 1.0, busy=0.5, work=0.45, started=3, price=0.14)
     assert room.stream_price() == pytest.approx(0.14)
     assert room.own_verdict(4, now=clocks.now) is None

@@ -53,8 +53,12 @@ the pump, which this rule does not read: the replay stream, the sockets, the che
 5-10 % of a core in bench/ingest.py). The stream price (``stream_price``) is the pump's seconds per
 second per started stream over the window: ``steady_work_clock`` (``FramePump.steady_work_s``, the
 time of the frames of streams past their first few, ``pump.WARM_FRAMES``) over
-``steady_streams_clock`` (``FramePump.steady_streams_s``, those streams' stream-seconds); None,
-and the stream admitted, until the window holds 0.1 stream-seconds of them. The body-model fit is
+``steady_streams_clock`` (``FramePump.steady_streams_s``, those streams' stream-seconds); None
+until the window holds 0.1 stream-seconds of them, and until then a stream counts at
+``unpriced_cost`` (15 % of a core: the dearest path's, the fit's), so at most 5 streams start
+before the first is measured: a burst of fit streams (a clinic's patients reconnecting to a
+restarted replica; bench/ingest.py's ramp admitted 8 of 10 within the first 0.3 s once, 98 %
+busy and p99 1.5 s for all of them) cannot fill the core unpriced. The body-model fit is
 one of the pump's timed stages (``fit``), so a fit stream's price is what it costs: about 12 % of
 a core at 30 Hz (4 ms a frame), where eight exceed a core; a rig stream costs about 1 %, so the
 rule never binds on the rig path. It reads no process-wide figure: another replica in the same
@@ -97,12 +101,13 @@ class HeadroomConfig:
     min_ratio: float = 0.2  # the marginal time per frame over the average, at least
     max_wait_ms: float = 80.0
     max_own: float = 0.75
+    unpriced_cost: float = 0.15  # a first stream's share of a core until one is priced (the fit's)
 
     def __post_init__(self) -> None:
         if not (self.max_lag_ms > 0 and self.max_busy > 0 and self.max_wait_ms > 0 and self.max_own > 0
-                and self.default_cost >= 0 and self.overhead >= 1):
+                and self.default_cost >= 0 and self.overhead >= 1 and self.unpriced_cost >= 0):
             raise ValueError("HeadroomConfig: max_lag_ms, max_busy, max_wait_ms, max_own > 0, default_cost "
-                             ">= 0 and overhead >= 1 expected")
+                             "and unpriced_cost >= 0 and overhead >= 1 expected")
         if not 0 < self.interval_s < self.window_s:
             raise ValueError("HeadroomConfig: 0 < interval_s < window_s expected")
 
@@ -223,18 +228,22 @@ class Headroom:
 
     def own_verdict(self, streams: int, now: float | None = None) -> str | None:
         """The rule for the first streams (module docstring): None when ``streams + 1`` streams at
-        ``stream_price`` fit within ``max_own``, else why not; an admission is counted for
-        ``verdict``'s projection."""
+        ``stream_price`` (``unpriced_cost`` before it is measured) fit within ``max_own``, else
+        why not; the first stream always does; an admission is counted for ``verdict``'s
+        projection."""
         cfg = self.config
         if now is None:
             now = asyncio.get_running_loop().time()
         self._recent(now)
         price = self.stream_price()
-        if streams > 0 and price is not None:
+        if streams > 0:
+            priced = price is not None
+            price = price if price is not None else cfg.unpriced_cost
             projected = price * (streams + 1)
             if projected > cfg.max_own:
-                return self._refuse(f"ingest is at capacity: {streams} streams at {100 * price:.0f} % of a "
-                                    f"core each, {100 * projected:.0f} % with this stream (limit "
+                each = f"at {100 * price:.0f} % of a core each" + ("" if priced else " until one is measured")
+                return self._refuse(f"ingest is at capacity: {streams} streams {each}, "
+                                    f"{100 * projected:.0f} % with this stream (limit "
                                     f"{100 * cfg.max_own:.0f} %); try again later")
         self._admitted.append(now)
         return None
