@@ -173,7 +173,9 @@ def blank_implausible(angles: ArrayLike, names: Sequence[str], limits: JointLimi
 def _compile(table: Table, segments: Sequence[str], rest: Float, up: Float,
              limits: JointLimits | None = None) -> _Plan:
     index = {name: i for i, name in enumerate(segments)}
-    missing = [n for n in table.segment_names if n not in index]
+    channels = table.channels  # (a property that builds them: once here)
+    segment_names = table.segment_names
+    missing = [n for n in segment_names if n not in index]
     if missing:
         raise ValueError(f"stream lacks segment(s) {missing} that table {table.id!r} needs; "
                          f"it has {list(segments)}")
@@ -182,8 +184,8 @@ def _compile(table: Table, segments: Sequence[str], rest: Float, up: Float,
     rest_local: list[Float] = []
     e1, e2, e3 = [], [], []
     n_rows = sum(len(j.sides) for j in table.joints)
-    weights = np.zeros((len(table.channels), 3 * n_rows))
-    offsets = np.zeros(len(table.channels))
+    weights = np.zeros((len(channels), 3 * n_rows))
+    offsets = np.zeros(len(channels))
     root_row, yaw = None, None
     bound_rows: list[int] = []
     bound_channels: list[int] = []
@@ -215,10 +217,10 @@ def _compile(table: Table, segments: Sequence[str], rest: Float, up: Float,
                     bound_channels.append(k)
                 k += 1
     root_seg = child[root_row] if root_row is not None else 0
-    needed = sorted({index[n] for n in table.segment_names})
+    needed = sorted({index[n] for n in segment_names})
     kernel = AxisDecomposition(e1, e2, e3, np.swapaxes(np.array(rest_local), -1, -2), degrees=True)
     limits = limits or load_joint_limits()
-    names = [c.name for c in table.channels]
+    names = [c.name for c in channels]
     ranges = np.array([limits.ranges.get(names[i], HALF_TURN) for i in bound_channels]).reshape(-1, 2)
     rows = np.array(bound_rows, dtype=np.intp)
     cols = 3 * rows[:, None] + np.arange(3)

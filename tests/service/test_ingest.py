@@ -31,6 +31,8 @@ from core.tables import load_table
 from service.capture.worker import WorkerConfig
 from service.server.access import Role
 from service.server.app import create_app
+from service.server.ingest import hello as hello_module
+from service.server.ingest.hello import HelloError, parse_hello
 from service.server.ingest.link import IngestConfig, IngestHub
 from service.server.protocol import decode_frame
 from service.server.settings import Settings
@@ -238,6 +240,22 @@ def test_bad_hellos_are_refused_with_1008(server: tuple[str, FastAPI], hello: An
         error = json.loads(ws.recv(timeout=10))
         assert error["type"] == "error" and error["seq"] is None and reason in error["reason"], error
         assert closed_with(ws)[0] == 1008
+
+
+def test_a_layout_checked_once_is_not_rebuilt_and_a_bad_one_is_refused_every_time(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """``parse_hello``'s layout check builds an extractor once per layout and table; a layout
+    that fails is never remembered, so it fails after a good one of the same table too."""
+    good, bad = soma_hello(), soma_hello(segments=["Hipz", *REC.segments[1:]])
+    first = parse_hello(json.dumps(good))
+    built: list[int] = []
+    real = hello_module.AngleExtractor
+    monkeypatch.setattr(hello_module, "AngleExtractor", lambda *a, **k: built.append(1) or real(*a, **k))
+    again = parse_hello(json.dumps(good))
+    for _ in range(2):
+        with pytest.raises(HelloError, match=r"lacks segment\(s\) \['Hips'\]"):
+            parse_hello(json.dumps(bad))
+    assert again.table is first.table and len(built) == 2  # the good one's check was not rebuilt
 
 
 def test_oversize_messages_close_with_1009_and_a_taken_name_with_1013(server: tuple[str, FastAPI]) -> None:

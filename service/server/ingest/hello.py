@@ -301,8 +301,21 @@ def _image_size(value: object) -> tuple[int, int] | None:
     return (value[0], value[1])
 
 
+#: layouts that passed ``_check_layout``: (id of the table, segments, rest pose bytes, up) -> that
+#: table, held so that its id is not reused while the entry stands (tables are parsed once per
+#: file version, ``core.tables``, so every stream of a layout meets the same table object)
+_LAYOUTS_OK: dict[tuple[int, tuple[str, ...], bytes | None, tuple[float, float, float] | None], Table] = {}
+_LAYOUTS_MAX = 64
+
+
 def _check_layout(table: Table, info: StreamInfo) -> None:
-    """The extractor's own construction checks: segments cover the table, rest pose, up axis."""
+    """The extractor's own construction checks: segments cover the table, rest pose, up axis.
+    A layout that passed once with this table passes without building the extractor again
+    (about 1 ms, most of a landmark hello's checks, once per connecting patient)."""
+    rest = None if info.rest is None else np.ascontiguousarray(info.rest, dtype=np.float64).tobytes()
+    key = (id(table), info.segments, rest, info.up)
+    if _LAYOUTS_OK.get(key) is table:
+        return
     try:
         AngleExtractor(table, segments=info.segments, rest=info.rest, up=info.up,
                        filter=FilterSpec(kind="none"))
@@ -312,3 +325,6 @@ def _check_layout(table: Table, info: StreamInfo) -> None:
         if reason.startswith("stream lacks") and strangers:
             reason += f" (not names of {table.body_model}'s skeleton: {strangers[:8]})"
         raise HelloError(reason) from None
+    if len(_LAYOUTS_OK) >= _LAYOUTS_MAX:
+        _LAYOUTS_OK.clear()
+    _LAYOUTS_OK[key] = table
