@@ -25,6 +25,11 @@ same constants (``ContactSettings``; none new):
 4. *Targets*: a standing foot's heel and toe are pulled toward its spot moved along the rays onto
    the floor (``contact_targets``: a spot more than ``plane_tolerance`` above the floor gets
    none), or toward the spot as it is where no floor is known yet.
+5. *Ramp* (opt-in, ``ramp_frames``): the contact term's sigma is ``sigma_contact_m`` times
+   ``max(1, ramp_frames / n)``, ``n`` the frames the standing feet's spots are medians of (the
+   shorter of two): a spot made of a stance's first frames carries that moment's held depth
+   error, so it pulls weakly until the stance has lasted (docs/bodyfit.md, "Ground contact,
+   live"). None: the full weight from a stance's first held frame.
 """
 
 from __future__ import annotations
@@ -53,9 +58,10 @@ _FOOT_LANDMARKS = ((30, 32), (29, 31))
 class LiveContact:
     """The causal contact state of one person stream (see the module docstring)."""
 
-    def __init__(self, settings: ContactSettings, window: int = 900) -> None:
+    def __init__(self, settings: ContactSettings, window: int = 900, ramp_frames: int | None = None) -> None:
         self.s = settings
         self.window = window
+        self.ramp_frames = ramp_frames
         self.reset()
 
     def reset(self) -> None:
@@ -129,6 +135,15 @@ class LiveContact:
             if np.isfinite(tg).any():
                 out = tg if out is None else np.where(np.isfinite(out), out, tg)
         return out
+
+    def sigma(self, sigma_contact_m: float) -> float:
+        """This frame's contact sigma (m): ``sigma_contact_m`` ramped by the standing feet's
+        stance length (the module docstring's step 5; call after ``targets``)."""
+        if self.ramp_frames is None:
+            return sigma_contact_m
+        runs = [len(run) for foot, run in enumerate(self._run) if self._standing[foot] and run]
+        n = min(runs) if runs else 1
+        return sigma_contact_m * max(1.0, self.ramp_frames / n)
 
     def _target(self, foot: int, pts: Float, n_markers: int) -> Float:
         """``[M, 3]``: the spot's points moved onto the floor (``contact_targets``'s rules)."""

@@ -115,7 +115,12 @@ class BodyFitter:
     default): not at all; a frame given ``prior`` or ``contact`` (the offline smoother's passes)
     does not use it. Off by default: on the dev views it helps the live fit (16.6 / 14.5 ->
     13.6 / 14.4) but on the grounded synthetic squat at 30 deg it hurts (6.5 -> 7.0) and its
-    cost per frame sits at the fit's 5 ms p99 budget (docs/bodyfit.md). ``arm_lengths``: the
+    cost per frame sits at the fit's 5 ms p99 budget (docs/bodyfit.md). ``ground_ramp``
+    (frames; None: off): the contact term weakened while a stance is young (its sigma times
+    ``ground_ramp / n`` over its first ``n < ground_ramp`` frames, ``core.bodyfit.livecontact``);
+    at 600 no synthetic take gets worse by more than 0.05 and the grounded squats' legs improve
+    (6.5 -> 6.1 at 30 deg, 3.7 -> 3.3 at 60), but the 100-frame dev views barely move (0.02 / 0.03),
+    so it is not the default either (docs/bodyfit.md). ``arm_lengths``: the
     arms' lengths from the image seen so far (``core.bodyfit.armlengths``), None (the default):
     the world landmarks'; off by default: the synthetic elbows improve (11.7 -> 9.0 deg) but the
     side raise's hips at 30 deg get worse (docs/bodyfit.md, "The arms")."""
@@ -123,7 +128,7 @@ class BodyFitter:
     def __init__(self, settings: FitSettings | None = None, *, shape: BodyShape | None = None,
                  limits: JointLimits | None = None, shape_every: int = 15, shape_window: int = 900,
                  max_cost: float = 25.0, arm_choice: ArmChoice | None = DEFAULT_ARM_CHOICE,
-                 ground: ContactSettings | None = None,
+                 ground: ContactSettings | None = None, ground_ramp: int | None = None,
                  arm_lengths: ArmLengthSettings | None = DEFAULT_ARM_LENGTHS) -> None:
         self.settings = settings or FitSettings()
         #: the arms' lengths from the image seen so far (``core.bodyfit.armlengths``); None: the
@@ -131,7 +136,8 @@ class BodyFitter:
         self._arms = None if arm_lengths is None or shape is not None else ArmLengths(
             arm_lengths, window=shape_window)
         #: ground contact from the frames seen so far (``core.bodyfit.livecontact``); None: off
-        self._ground = None if ground is None else LiveContact(ground, window=shape_window)
+        self._ground = None if ground is None else LiveContact(ground, window=shape_window,
+                                                               ramp_frames=ground_ramp)
         self.arm_choice = arm_choice
         self._tests = 0  # frames the arm choice ran on (it alternates between the arms)
         self._fixed_shape = shape
@@ -184,6 +190,11 @@ class BodyFitter:
                                    float(self._last.t_root[2]), obs.camera.f, self.settings.min_visibility,
                                    len(MARKERS))
         free = None
+        with_contact = self.settings
+        if live is not None and contact is not None:  # the ramp: a young stance's spot pulls weakly
+            sigma = live.sigma(self.settings.sigma_contact_m)
+            if sigma != self.settings.sigma_contact_m:
+                with_contact = replace(self.settings, sigma_contact_m=sigma)
         if live is not None and contact is not None and iterations >= 2:
             # the steps before the last without the contact term: the stance's spot is built from
             # that free fit, so the targets do not feed back into the spot they come from
@@ -194,8 +205,9 @@ class BodyFitter:
             fit_terms = copy.copy(free_terms)  # the same terms with the contact targets added
             has = np.isfinite(contact).all(axis=1)
             fit_terms.contact_idx, fit_terms.contact_pts = np.flatnonzero(has), contact[has]
+            fit_terms.s = with_contact
         else:
-            fit_terms = terms(obs, settings=self.settings, prior=continuity, limits=self._limits,
+            fit_terms = terms(obs, settings=with_contact, prior=continuity, limits=self._limits,
                               contact=contact)
         pose, posed, cost = solve(self._kin, obs, start, settings=self.settings, prior=continuity,
                                   iterations=iterations, limits=self._limits, terms=fit_terms)
