@@ -14,6 +14,7 @@ Besides the command lines, only the file formats (this module, ``core.io.recordi
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from collections.abc import Callable, Mapping
@@ -208,8 +209,9 @@ class Table:
 
 
 def load_skeleton(path: str | Path) -> Skeleton:
-    """Read and validate a skeleton file (parsed once per version of the file, ``_parsed``)."""
-    return _parsed("skeleton", Path(path), lambda p: parse_skeleton(_read_json(p), doc=p.name))
+    """Read and validate a skeleton file (parsed once per content of the file, ``_parsed``)."""
+    p = Path(path)
+    return _parsed("skeleton", p, lambda data: parse_skeleton(data, doc=p.name))
 
 
 def parse_skeleton(data: Any, *, doc: str = "skeleton") -> Skeleton:
@@ -238,7 +240,7 @@ def shipped_skeletons() -> dict[str, Path]:
     """Body model name -> skeleton file, for every file in ``calibrations/skeletons``."""
     found: dict[str, Path] = {}
     for p in sorted(SKELETONS_DIR.glob("*.json")):
-        body_model = _parsed("body_model", p, lambda q: _read_json(q).get("body_model"))
+        body_model = _parsed("body_model", p, lambda data: data.get("body_model"))
         if isinstance(body_model, str):
             found[body_model] = p
     return found
@@ -274,7 +276,7 @@ def load_table(name_or_path: str | Path, *, skeleton: Skeleton | None = None) ->
         p = tables[str(name_or_path)]
     if skeleton is not None:
         return parse_table(_read_json(p), doc=p.name, skeleton=skeleton, source_path=str(p))
-    return _parsed("table", p, lambda q: parse_table(_read_json(q), doc=q.name, source_path=str(q)))
+    return _parsed("table", p, lambda data: parse_table(data, doc=p.name, source_path=str(p)))
 
 
 def parse_table(
@@ -501,35 +503,44 @@ def _check_unique(top: Field, names: list[str], what: str) -> None:
 
 
 _T = TypeVar("_T")
-#: (kind, path) -> ((mtime ns, size) of the file when parsed, what ``parse`` made of it)
-_PARSED: dict[tuple[str, str], tuple[tuple[int, int], object]] = {}
+#: (kind, path) -> (digest of the file's bytes when built, what ``build`` made of it)
+_PARSED: dict[tuple[str, str], tuple[bytes, object]] = {}
 _PARSED_MAX = 256
 
 
-def _parsed(kind: str, path: Path, parse: Callable[[Path], _T]) -> _T:
-    """``parse(path)``, made once per version of the file (its modification time and size) and
-    shared: tables and skeletons are immutable once loaded, and every live stream that starts
-    loads its table twice (its hello, its extractors), about 5 ms a parse. A file changed on disk
-    is parsed again; one that fails to parse is not kept (the next call raises again)."""
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        raise SchemaError(f"{path}: no such file") from None
-    key, stamp = (kind, str(path)), (st.st_mtime_ns, st.st_size)
+def _parsed(kind: str, path: Path, build: Callable[[Any], _T]) -> _T:
+    """``build(the file's JSON)``, made once per content of the file and shared: tables and
+    skeletons are immutable once loaded, and every live stream that starts loads its table twice
+    (its hello, its extractors), about 5 ms a parse where reading and hashing the file takes
+    some 20 us. Keyed by the bytes' digest, not the modification time, whose granularity (a
+    clock tick) can hide a rewrite of the same size; a file that fails is not kept (the next
+    call raises again)."""
+    data = _read_bytes(path)
+    digest = hashlib.blake2b(data, digest_size=16).digest()
+    key = (kind, str(path))
     hit = _PARSED.get(key)
-    if hit is not None and hit[0] == stamp:
+    if hit is not None and hit[0] == digest:
         return cast(_T, hit[1])
-    value = parse(path)
+    value = build(_decode_json(data, path))
     if len(_PARSED) >= _PARSED_MAX:
         _PARSED.clear()
-    _PARSED[key] = (stamp, value)
+    _PARSED[key] = (digest, value)
     return value
 
 
-def _read_json(path: Path) -> Any:
+def _read_bytes(path: Path) -> bytes:
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        return path.read_bytes()
     except FileNotFoundError:
         raise SchemaError(f"{path}: no such file") from None
+
+
+def _decode_json(data: bytes, path: Path) -> Any:
+    try:
+        return json.loads(data.decode("utf-8"))
     except json.JSONDecodeError as exc:
         raise SchemaError(f"{path.name}: not valid JSON: {exc}") from None
+
+
+def _read_json(path: Path) -> Any:
+    return _decode_json(_read_bytes(path), path)

@@ -128,20 +128,22 @@ def test_load_table_by_name_and_path_and_bad_files(tmp_path: Path) -> None:
         load_table(broken)
 
 
-def test_a_table_file_is_parsed_once_per_version_of_it(tmp_path: Path) -> None:
-    """Every live stream loads its table: the parsed table is shared until the file changes (its
-    modification time or size); a file that fails is not kept, so it fails every time."""
+def test_a_table_file_is_parsed_once_per_content_of_it(tmp_path: Path) -> None:
+    """Every live stream loads its table: the parsed table is shared until the file's bytes
+    change, even a rewrite of the same size with the same modification time; a file that fails
+    is not kept, so it fails every time."""
     path = tmp_path / "t.json"
-    path.write_text(json.dumps(SOMA), encoding="utf-8")
+    first_doc, second_doc = copy.deepcopy(SOMA), copy.deepcopy(SOMA)
+    first_doc["title"], second_doc["title"] = "version aaaa", "version bbbb"
+    path.write_text(json.dumps(first_doc), encoding="utf-8")
+    stamp = path.stat()
     first = load_table(path)
     assert load_table(path) is first and load_table("soma_gemx") is load_table("soma_gemx")
-    doc = copy.deepcopy(SOMA)
-    doc["title"] = "changed on disk"
-    path.write_text(json.dumps(doc), encoding="utf-8")
-    stamp = path.stat().st_mtime_ns
-    os.utime(path, ns=(stamp, stamp + 1_000_000))  # a new version even on a coarse clock
+    path.write_text(json.dumps(second_doc), encoding="utf-8")
+    os.utime(path, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))  # same size, same time: new bytes
+    assert path.stat().st_size == stamp.st_size
     again = load_table(path)
-    assert again is not first and again.title == "changed on disk" and first.title != again.title
+    assert again is not first and (first.title, again.title) == ("version aaaa", "version bbbb")
     path.write_text('{"format": ', encoding="utf-8")
     for _ in range(2):
         with pytest.raises(SchemaError, match=r"t\.json: not valid JSON"):
