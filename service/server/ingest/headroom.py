@@ -35,8 +35,8 @@ measured 0.24 ms of CPU a frame for 0.16 ms in the stages at 100 patients), and 
 (``marginal_ratio``: the slope of a round's time on its frames, least squares over the window's
 rounds from ``round_probe``, over the average; the rig's and the extraction's calls cost about 0.5
 ms a round whatever its size): with few streams a round holds a few frames, so the average frame
-carries most of a call (0.6-0.8 ms a frame at 20 patients against 0.25 at 100) and a 20-a-second
-ramp of new patients was refused at 61-64 % busy. The replica's whole CPU over its open streams,
+carries most of a call (0.5-0.8 ms a frame at 20 patients against 0.25 at 100) and a 10-a-second
+ramp of new patients was refused at 60-64 % busy. The replica's whole CPU over its open streams,
 the rule before that, also charged the base load (the replay stream, the sampler, the rounds' fixed
 costs) to each stream: several times the marginal cost with few streams open, so a replica refused
 patients while most of its core was idle (84 of 100 admitted at 70 % busy). Without a work clock,
@@ -108,6 +108,8 @@ class HeadroomConfig:
                 and self.default_cost >= 0 and self.overhead >= 1 and self.unpriced_cost >= 0):
             raise ValueError("HeadroomConfig: max_lag_ms, max_busy, max_wait_ms, max_own > 0, default_cost "
                              "and unpriced_cost >= 0 and overhead >= 1 expected")
+        if not (self.min_rounds >= 2 and 0 < self.min_ratio <= 1):
+            raise ValueError("HeadroomConfig: min_rounds >= 2 and 0 < min_ratio <= 1 expected")
         if not 0 < self.interval_s < self.window_s:
             raise ValueError("HeadroomConfig: 0 < interval_s < window_s expected")
 
@@ -235,13 +237,13 @@ class Headroom:
         if now is None:
             now = asyncio.get_running_loop().time()
         self._recent(now)
-        price = self.stream_price()
+        measured = self.stream_price()
         if streams > 0:
-            priced = price is not None
-            price = price if price is not None else cfg.unpriced_cost
+            price = cfg.unpriced_cost if measured is None else measured
             projected = price * (streams + 1)
             if projected > cfg.max_own:
-                each = f"at {100 * price:.0f} % of a core each" + ("" if priced else " until one is measured")
+                until = " until one is measured" if measured is None else ""
+                each = f"at {100 * price:.0f} % of a core each{until}"
                 return self._refuse(f"ingest is at capacity: {streams} streams {each}, "
                                     f"{100 * projected:.0f} % with this stream (limit "
                                     f"{100 * cfg.max_own:.0f} %); try again later")

@@ -303,7 +303,7 @@ def _image_size(value: object) -> tuple[int, int] | None:
 
 #: layouts that passed ``_check_layout``: (id of the table, segments, rest pose bytes, up) -> that
 #: table, held so that its id is not reused while the entry stands (tables are parsed once per
-#: file version, ``core.tables``, so every stream of a layout meets the same table object)
+#: content of their file, ``core.tables``, so every stream of a layout meets the same table object)
 _LAYOUTS_OK: dict[tuple[int, tuple[str, ...], bytes | None, tuple[float, float, float] | None], Table] = {}
 _LAYOUTS_MAX = 64
 

@@ -110,12 +110,11 @@ class FramePump:
         #: seconds spent per stage (bench/ingest.py reads them): the rig, the fit, the extraction,
         #: the rest of ``LiveStream.process`` (encoding, publishing, sending, listeners)
         self.stage_s = {"rig": 0.0, "fit": 0.0, "extract": 0.0, "publish": 0.0}
-        #: (``time.monotonic()`` at a round's end, the seconds its oldest frame spent in the server:
-        #: from ``offer`` to the round's end) of the last rounds (admission reads them, ``Headroom``)
-        self.waits: deque[tuple[float, float]] = deque(maxlen=512)
-        #: (``time.monotonic()`` at a round's end, its frames, the seconds its stages took) of the
-        #: last rounds: admission reads what a frame costs beyond the rounds' fixed parts
-        self.rounds: deque[tuple[float, int, float]] = deque(maxlen=512)
+        #: the last rounds, as (``time.monotonic()`` at the round's end, the seconds its oldest frame
+        #: spent in the server: from ``offer`` to that end, its frames, the seconds its stages
+        #: took); admission reads how long frames wait and what a frame costs beyond a round's
+        #: fixed parts (``Headroom``)
+        self.rounds: deque[tuple[float, float, int, float]] = deque(maxlen=512)
         self._steady_work_s = 0.0
         self._steady: set[Slot] = set()  # open slots past their first ``WARM_FRAMES``
         self._streams_s = 0.0  # stream-seconds of ``_steady`` up to ``_streams_at`` (monotonic)
@@ -148,13 +147,13 @@ class FramePump:
         """The most seconds a frame spent in the server (offered to processed, skipped ones too)
         in the rounds that ended within the last ``window_s`` (0 when none did)."""
         since = time.monotonic() - window_s
-        return max((wait for end, wait in self.waits if end >= since), default=0.0)
+        return max((wait for end, wait, _, _ in self.rounds if end >= since), default=0.0)
 
     def rounds_in(self, window_s: float) -> list[tuple[int, float]]:
         """``(frames, seconds of the stages)`` of the rounds that ended within the last
         ``window_s`` (admission's round probe, ``Headroom.marginal_ratio``)."""
         since = time.monotonic() - window_s
-        return [(frames, spent) for end, frames, spent in self.rounds if end >= since]
+        return [(frames, spent) for end, _, frames, spent in self.rounds if end >= since]
 
     def open(self, slot: Slot) -> Slot:
         """Start the task if it is not running (on the running loop); returns ``slot``."""
@@ -211,8 +210,7 @@ class FramePump:
                 except Exception:  # a bug: the pump must go on for every other stream
                     log.exception("ingest pump: a batch of %d frames failed", len(taken))
                 end = time.monotonic()
-                self.waits.append((end, end - oldest))
-                self.rounds.append((end, len(taken), self.work_s() - work))
+                self.rounds.append((end, end - oldest, len(taken), self.work_s() - work))
 
     async def _process(self, taken: list[tuple[Slot, int, Pending]]) -> None:
         stage = self.stage_s
